@@ -1,0 +1,228 @@
+"""The `dtdata` command line: parse -> config -> pipelines.<verb>.run -> summary. No logic lives here."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from dtdata.errors import ConfigError, DtdataError
+
+app = typer.Typer(
+    name="dtdata",
+    help="robomimic demonstrations as a Parquet store: convert, relabel, rank, train and inspect.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+out = Console()
+err = Console(stderr=True)
+T = TypeVar("T")
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary instead of tables.")]
+
+
+def _call(fn: Callable[[], T]) -> T:
+    """Run a pipeline; its errors become one `error:` line and an exit code (1 bad input, 2 bad usage)."""
+    try:
+        return fn()
+    except ConfigError as exc:
+        _error(exc)
+        raise typer.Exit(2) from None
+    except DtdataError as exc:
+        _error(exc)
+        raise typer.Exit(1) from None
+
+
+def _error(exc: Exception) -> None:
+    """One line on stderr, never wrapped, whatever the terminal width."""
+    sys.stderr.write(f"error: {' '.join(str(exc).split())}\n")
+
+
+@contextlib.contextmanager
+def _progress(enabled: bool = True) -> Iterator[Callable[[str, int, int], None]]:
+    """A rich progress bar keyed by description; the callback is (description, done, total)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    if not enabled or not err.is_terminal:
+        yield lambda desc, done, total: None
+        return
+    bars: dict[str, Any] = {}
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TimeRemainingColumn(), console=err, transient=False,
+    ) as prog:
+
+        def update(desc: str, done: int, total: int) -> None:
+            if desc not in bars:
+                bars[desc] = prog.add_task(desc, total=total)
+            prog.update(bars[desc], completed=done, total=total)
+
+        yield update
+
+
+def _print_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, indent=1, default=str) + "\n")
+
+
+def _table(title: str, columns: list[str], rows: list[list[Any]]) -> Table:
+    table = Table(title=title, title_justify="left")
+    for i, c in enumerate(columns):
+        table.add_column(c, justify="left" if i == 0 else "right")
+    for r in rows:
+        table.add_row(*("" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v)) for v in r))
+    return table
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
+# --- generate ---------------------------------------------------------------------------------------------
+
+
+@app.command()
+def generate(
+    out_dir: Annotated[Path, typer.Argument(help="Folder for <task>_ph.hdf5, <task>_mh.hdf5, <task>_mg.hdf5.")],
+    task: Annotated[str, typer.Option(help="lift or can.")] = "lift",
+    ph: Annotated[int | None, typer.Option(help="Proficient-human demos (a clean scripted expert).")] = None,
+    mh: Annotated[int | None, typer.Option(help="Multi-human demos (6 operators, better/okay/worse).")] = None,
+    mg: Annotated[int | None, typer.Option(help="Machine-generated rollouts (policies of widely varying skill).")] = None,
+    seed: Annotated[int, typer.Option(help="Same seed, identical files.")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    as_json: JsonOpt = False,
+) -> None:
+    """Make the embedded default dataset: scripted robosuite demos in the exact robomimic layout."""
+    from dtdata.pipelines import generate as pipeline
+
+    sizes = {k: v for k, v in {"ph": ph, "mh": mh, "mg": mg}.items() if v is not None}
+    with _progress(not as_json) as progress:
+        result = _call(lambda: pipeline.run(
+            pipeline.GenerateConfig(out_dir=out_dir, task=task, seed=seed, workers=workers, **sizes), progress
+        ))
+    if as_json:
+        _print_json({"files": {k: str(v) for k, v in result.files.items()}, "rows": result.rows})
+        return
+    cols = ["file", "source", "episodes", "success", "mean length", "steps", "seconds"]
+    rows = [[Path(r["file"]).name, r["source"], r["episodes"], _pct(r["success_rate"]), r["mean_length"], r["steps"],
+             r["seconds"]] for r in result.rows]
+    out.print(_table(f"generated {task} data in {out_dir}", cols, rows))
+
+
+# --- convert / export ---------------------------------------------------------------------------------------
+
+
+@app.command()
+def convert(
+    files: Annotated[list[Path], typer.Argument(help="robomimic HDF5 files (MG, PH, MH).")],
+    out_store: Annotated[Path, typer.Option("--out", help="Store folder (created, or merged into).")],
+    source: Annotated[str, typer.Option(help="auto, ph, mh or mg.")] = "auto",
+    as_json: JsonOpt = False,
+) -> None:
+    """Convert robomimic HDF5 files into a partitioned Parquet store, losslessly."""
+    from dtdata.pipelines import convert as pipeline
+
+    with _progress(not as_json) as progress:
+        result = _call(lambda: pipeline.run(pipeline.ConvertConfig(tuple(files), out_store, source), progress))
+    rows = [
+        {**f.__dict__, "steps_per_s": f.steps / f.seconds, "mb_per_s": f.bytes_read / 1e6 / f.seconds}
+        for f in result.files
+    ]
+    if as_json:
+        _print_json({"store": str(result.store), "files": rows})
+        return
+    cols = ["file", "task", "source", "episodes", "steps", "steps/s", "MB/s", "replaced"]
+    out.print(_table(f"converted into {result.store}", cols, [
+        [r["file"], r["task"], r["source"], r["episodes"], r["steps"], f"{r['steps_per_s']:,.0f}",
+         f"{r['mb_per_s']:.1f}", "yes" if r["replaced"] else "no"] for r in rows
+    ]))
+
+
+@app.command()
+def export(
+    store: Annotated[Path, typer.Argument(help="Store folder.")],
+    format: Annotated[str, typer.Option("--format", help="Output format.")] = "robomimic",
+    source: Annotated[str | None, typer.Option(help="ph, mh or mg: the source whose file to write.")] = None,
+    file: Annotated[str | None, typer.Option("--file", help="The converted file's name, when a source has several.")] = None,
+    task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
+    out_file: Annotated[Path | None, typer.Option("--out", help="Output file (default: ./<original name>).")] = None,
+    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Write a converted file back in the robomimic layout, every dataset and attribute as it was."""
+    from dtdata.pipelines import export as pipeline
+
+    result = _call(lambda: pipeline.run(pipeline.ExportConfig(store, out_file, source, file, task, format, force)))
+    if as_json:
+        _print_json({"path": str(result.path), "source_file": result.source_file, "episodes": result.episodes,
+                     "steps": result.steps})
+        return
+    out.print(f"wrote {result.path} ({result.episodes} demos, {result.steps} steps) from {result.source_file}")
+
+
+# --- info / validate ----------------------------------------------------------------------------------------
+
+
+@app.command()
+def info(
+    path: Annotated[Path, typer.Argument(help="A store folder or a robomimic HDF5 file.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Summarise a store or an HDF5 file: tasks, sources, episodes, steps, columns, filter keys, rewards."""
+    from dtdata.pipelines import info as pipeline
+
+    result = _call(lambda: pipeline.run(pipeline.InfoConfig(path)))
+    if as_json:
+        _print_json(result.to_dict())
+        return
+    rows = [[s.task, s.source, ", ".join(s.files), s.episodes, s.steps, f"{s.mean_length:.1f}", _pct(s.success_rate)]
+            for s in result.sources]
+    out.print(_table(f"{result.kind} {result.path}", ["task", "source", "files", "episodes", "steps", "mean length",
+                                                       "success"], rows))
+    out.print(_table("columns", ["column", "dataset", "dtype", "shape"],
+                     [[c, d["dataset"], d["dtype"], d["shape"]] for c, d in result.columns.items()]))
+    if result.filter_keys:
+        out.print(_table("filter keys", ["name", "episodes"], [[k, v] for k, v in result.filter_keys.items()]))
+    rewards = [[t, name, json.dumps(p)] for t, r in result.rewards.items() for name, p in r.items()]
+    out.print(_table("rewards", ["task", "reward", "definition"], rewards) if rewards else "rewards: as recorded only")
+    if result.selections:
+        out.print(_table("selections", ["name", "episodes", "steps", "definition"], [
+            [k, v.get("episodes"), v.get("steps"), v.get("definition")] for k, v in result.selections.items()
+        ]))
+
+
+@app.command()
+def validate(
+    path: Annotated[Path, typer.Argument(help="A store folder or a robomimic HDF5 file.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Check layout and values (shapes, lengths, dtypes, NaN/inf, action range, masks); list every problem."""
+    from dtdata.pipelines import validate as pipeline
+
+    result = _call(lambda: pipeline.run(pipeline.ValidateConfig(path)))
+    if as_json:
+        _print_json({"path": str(path), "ok": result.ok, "episodes": result.episodes,
+                     "problems": [p.__dict__ for p in result.problems]})
+    else:
+        for p in result.problems:
+            sys.stderr.write(f"problem: {p}\n")
+        out.print(f"{result.kind} {path}: {result.episodes} episodes, {len(result.problems)} problems")
+    if not result.ok:
+        raise typer.Exit(1)
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,296 @@
+"""The Parquet store: manifest, episodes, models and steps tables, and all-or-nothing transactions.
+
+Every change goes through a `Transaction`: the task folders it touches are built in a staging folder beside
+them (unchanged files hard-linked, never rewritten), then swapped in and the manifest written last. A
+`COMMITTED` marker in the staging folder makes the swap restartable: opening a store rolls an interrupted
+commit forward, and discards a staging folder that never reached its marker.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import os
+import shutil
+import uuid
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from dtdata import schemas as S
+from dtdata.errors import StoreError
+
+log = logging.getLogger(__name__)
+
+_STAGING_PREFIX = ".staging-"
+_TRASH = "trash"
+_COMMITTED = "COMMITTED"
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+def new_manifest() -> dict[str, Any]:
+    import dtdata
+
+    return {
+        "format": S.FORMAT_NAME,
+        "format_version": S.FORMAT_VERSION,
+        "tasks": {},
+        "provenance": {"dtdata": dtdata.__version__},
+    }
+
+
+def new_task_manifest(env_name: str) -> dict[str, Any]:
+    return {"env_name": env_name, "sources": {}, "files": [], "columns": {}, "rewards": {}, "selections": {}}
+
+
+class Store:
+    """A dtdata store on disk. Cheap to open: reads the manifest only."""
+
+    def __init__(self, path: Path, manifest: dict[str, Any]) -> None:
+        self.path = path
+        self.manifest = manifest
+
+    # --- opening ---------------------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, path: str | Path) -> Store:
+        path = Path(path)
+        _recover(path)
+        mf = path / S.MANIFEST
+        if not mf.is_file():
+            raise StoreError(f"not a dtdata store (no {S.MANIFEST})", file=path)
+        try:
+            manifest = json.loads(mf.read_text())
+        except json.JSONDecodeError as exc:
+            raise StoreError(f"manifest is not valid JSON ({exc})", file=mf) from exc
+        if manifest.get("format") != S.FORMAT_NAME:
+            raise StoreError("manifest is not a dtdata manifest", file=mf, field="format")
+        if manifest.get("format_version", 0) > S.FORMAT_VERSION:
+            raise StoreError(
+                f"format version {manifest['format_version']} is newer than this dtdata reads ({S.FORMAT_VERSION})",
+                file=mf,
+                field="format_version",
+            )
+        return cls(path, manifest)
+
+    @classmethod
+    def open_or_create(cls, path: str | Path) -> Store:
+        path = Path(path)
+        if path.exists() and not path.is_dir():
+            raise StoreError("exists and is not a folder", file=path)
+        _recover(path)
+        if (path / S.MANIFEST).exists():
+            return cls.open(path)
+        if path.exists() and any(p for p in path.iterdir() if not p.name.startswith(".")):
+            raise StoreError("folder is not empty and is not a dtdata store", file=path)
+        return cls(path, new_manifest())
+
+    # --- reading ---------------------------------------------------------------------------------------
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.manifest["tasks"])
+
+    def task(self, task: str) -> dict[str, Any]:
+        try:
+            return self.manifest["tasks"][task]
+        except KeyError:
+            raise StoreError(f"has no task {task!r} (tasks: {', '.join(self.tasks) or 'none'})", file=self.path) from None
+
+    def only_task(self) -> str:
+        if len(self.tasks) != 1:
+            raise StoreError(f"holds {len(self.tasks)} tasks ({', '.join(self.tasks)}); name one", file=self.path)
+        return self.tasks[0]
+
+    def column_specs(self, task: str) -> dict[str, S.ColumnSpec]:
+        return {c: S.ColumnSpec.from_dict(d) for c, d in self.task(task)["columns"].items()}
+
+    def steps_schema(self, task: str) -> pa.Schema:
+        """The union schema of a task's steps parts (pass it to readers: inference from one file drops columns)."""
+        fields = [pa.field(S.EPISODE, pa.int64()), pa.field(S.STEP, pa.int32())]
+        fields += [pa.field(c, spec.arrow_type) for c, spec in self.column_specs(task).items()]
+        for name in self.task(task)["rewards"]:
+            fields.append(pa.field(S.reward_column(name), pa.float64()))
+        if self.task(task)["rewards"]:
+            fields.append(pa.field(S.SUCCESS, pa.bool_()))
+        return pa.schema(fields)
+
+    def files(self, task: str, sources: Sequence[str] | None = None) -> list[dict[str, Any]]:
+        return [f for f in self.task(task)["files"] if sources is None or f["source"] in sources]
+
+    def part_paths(self, task: str, sources: Sequence[str] | None = None) -> list[Path]:
+        return [self.path / f["part"] for f in self.files(task, sources)]
+
+    def episodes(self, task: str, columns: Sequence[str] | None = None):
+        """The episodes table of a task as a polars DataFrame."""
+        import polars as pl
+
+        path = self.path / task / S.EPISODES_FILE
+        if not path.exists():
+            raise StoreError("missing episodes table", file=path)
+        return pl.read_parquet(path, columns=list(columns) if columns else None)
+
+    def episodes_arrow(self, task: str) -> pa.Table:
+        return pq.read_table(self.path / task / S.EPISODES_FILE)
+
+    def model_xml(self, task: str, sha256: str) -> str:
+        table = pq.read_table(self.path / task / S.MODELS_FILE, filters=[("model_sha256", "=", sha256)])
+        if table.num_rows == 0:
+            raise StoreError(f"no model with sha256 {sha256[:12]}", file=self.path / task / S.MODELS_FILE)
+        return table.column("model_xml")[0].as_py()
+
+    def read_steps(
+        self,
+        task: str,
+        columns: Sequence[str],
+        *,
+        episodes: Sequence[int] | None = None,
+        sources: Sequence[str] | None = None,
+    ) -> pa.Table:
+        """Steps of a task: only the named columns (plus episode and step), only the named episodes."""
+        import pyarrow.dataset as ds
+
+        schema = self.steps_schema(task)
+        missing = [c for c in columns if c not in schema.names]
+        if missing:
+            raise StoreError(f"has no steps column {missing[0]!r}", file=self.path / task, field=missing[0])
+        paths = [str(p) for p in self.part_paths(task, sources)]
+        cols = list(dict.fromkeys([S.EPISODE, S.STEP, *columns]))
+        if not paths:
+            return schema.empty_table().select(cols)
+        dataset = ds.dataset(paths, schema=schema, format="parquet")
+        filt = pc.field(S.EPISODE).isin(pa.array(np.asarray(episodes, dtype=np.int64))) if episodes is not None else None
+        return dataset.to_table(columns=cols, filter=filt)
+
+    def iter_part_row_groups(self, part: str | Path, columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
+        """A part file's row groups in order; each holds whole episodes."""
+        pf = pq.ParquetFile(self.path / part)
+        for i in range(pf.num_row_groups):
+            yield pf.read_row_group(i, columns=list(columns) if columns else None)
+
+    # --- writing ---------------------------------------------------------------------------------------
+
+    def transaction(self) -> Transaction:
+        return Transaction(self)
+
+
+class Transaction:
+    """Stage changes to some task folders and the manifest; `commit()` swaps them in, all or nothing."""
+
+    def __init__(self, store: Store) -> None:
+        self.store = store
+        self.manifest = copy.deepcopy(store.manifest)
+        self.staging = store.path / f"{_STAGING_PREFIX}{uuid.uuid4().hex[:12]}"
+        self.touched: set[str] = set()
+
+    def __enter__(self) -> Transaction:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None or self.staging.exists():
+            self.abort()
+
+    def touch(self, task: str) -> Path:
+        """Stage a task folder for changes: its current files are hard-linked into the staging copy."""
+        dst = self.staging / task
+        if task not in self.touched:
+            src = self.store.path / task
+            self.staging.mkdir(parents=True, exist_ok=True)
+            if src.exists():
+                shutil.copytree(src, dst, copy_function=_link_or_copy)
+            else:
+                dst.mkdir(parents=True)
+            self.touched.add(task)
+        return dst
+
+    def path_for(self, rel: str) -> Path:
+        """A staged path to write to. An existing (hard-linked) file there is unlinked first, never truncated."""
+        task = rel.split("/", 1)[0]
+        self.touch(task)
+        path = self.staging / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists():
+            path.unlink()
+        return path
+
+    def remove(self, rel: str) -> None:
+        self.touch(rel.split("/", 1)[0])
+        (self.staging / rel).unlink(missing_ok=True)
+
+    def staged(self, rel: str) -> Path:
+        return self.staging / rel
+
+    def commit(self) -> Store:
+        self.store.path.mkdir(parents=True, exist_ok=True)
+        self.staging.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.staging / S.MANIFEST, self.manifest)
+        (self.staging / _TRASH).mkdir(exist_ok=True)
+        (self.staging / _COMMITTED).write_text("\n".join(sorted(self.touched)) + "\n")
+        _roll_forward(self.store.path, self.staging)
+        self.store.manifest = self.manifest
+        return self.store
+
+    def abort(self) -> None:
+        if self.staging.exists() and not (self.staging / _COMMITTED).exists():
+            shutil.rmtree(self.staging, ignore_errors=True)
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def _roll_forward(root: Path, staging: Path) -> None:
+    tasks = [t for t in (staging / _COMMITTED).read_text().split() if t]
+    trash = staging / _TRASH
+    for task in tasks:
+        new = staging / task
+        if not new.exists():  # already swapped in by an earlier, interrupted roll-forward
+            continue
+        cur = root / task
+        if cur.exists():
+            os.rename(cur, trash / task)
+        os.rename(new, cur)
+    os.replace(staging / S.MANIFEST, root / S.MANIFEST) if (staging / S.MANIFEST).exists() else None
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def _recover(root: Path) -> None:
+    """Finish a commit that was interrupted after its marker; drop staging folders that never got one."""
+    if not root.is_dir():
+        return
+    for staging in sorted(root.glob(f"{_STAGING_PREFIX}*")):
+        if (staging / _COMMITTED).exists():
+            log.warning("finishing an interrupted commit in %s", staging)
+            _roll_forward(root, staging)
+        elif not _in_use(staging):
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _in_use(staging: Path) -> bool:
+    """A staging folder younger than a minute may belong to a command still running."""
+    import time
+
+    try:
+        return time.time() - staging.stat().st_mtime < 60
+    except FileNotFoundError:
+        return False
+
+
+def write_table_atomic(table: pa.Table, path: Path, **kwargs: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
+    pq.write_table(table, tmp, compression="zstd", **kwargs)
+    os.replace(tmp, path)

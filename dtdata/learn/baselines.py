@@ -1,0 +1,77 @@
+"""The model registry: a model name (`dtdata train --model`) -> a function building its ModelConfig.
+
+- `dt`: the Decision Transformer, conditioned on returns-to-go and the previous action, K = the user's context.
+- `bc`: naive behaviour cloning, state only (no RTG, no previous action, no timestep), K = 1. It is the same
+  transformer with a one-step window, so it shares heads, trainer and checkpoints with DT; with K = 1 the
+  attention reduces to a per-token linear map, which makes it a residual MLP over the state.
+- `bc-action`: `bc` plus the previous action.
+- %BC is `bc` trained on a selection, DT-1 is `dt` with context 1: the caller chooses the data.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from dtdata.learn.model import SIZES, ModelConfig
+
+DEFAULT_DT_CONTEXT = 20
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """What the user may choose; None means the model's own default."""
+
+    context: int | None = None
+    head: str = "gmm"
+    tokens: str = "stacked"
+    size: str = "small"
+    dropout: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.size not in SIZES:
+            raise ValueError(f"size must be one of {', '.join(SIZES)}, got {self.size!r}")
+        if self.context is not None and self.context < 1:
+            raise ValueError(f"context must be >= 1, got {self.context}")
+
+
+def _common(state_dim: int, act_dim: int, options: ModelOptions) -> dict:
+    return dict(
+        state_dim=state_dim, act_dim=act_dim, head=options.head, tokens=options.tokens,
+        dropout=options.dropout, **SIZES[options.size],
+    )
+
+
+def _bc_context(name: str, options: ModelOptions) -> int:
+    if options.context not in (None, 1):
+        raise ValueError(f"{name} uses context 1 (naive BC), got context {options.context}; use --model dt")
+    return 1
+
+
+def build_dt(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
+    context = DEFAULT_DT_CONTEXT if options.context is None else options.context
+    return ModelConfig(context=context, use_rtg=True, use_prev_action=True, use_timestep=True,
+                       **_common(state_dim, act_dim, options))
+
+
+def build_bc(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
+    return ModelConfig(context=_bc_context("bc", options), use_rtg=False, use_prev_action=False,
+                       use_timestep=False, **_common(state_dim, act_dim, options))
+
+
+def build_bc_action(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
+    return ModelConfig(context=_bc_context("bc-action", options), use_rtg=False, use_prev_action=True,
+                       use_timestep=False, **_common(state_dim, act_dim, options))
+
+
+MODELS: dict[str, Callable[[int, int, ModelOptions], ModelConfig]] = {
+    "dt": build_dt,
+    "bc": build_bc,
+    "bc-action": build_bc_action,
+}
+
+
+def build_model_config(name: str, state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
+    if name not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {name!r}")
+    return MODELS[name](state_dim, act_dim, options)

@@ -1,0 +1,133 @@
+"""`dtdata export --format robomimic`: a converted file written back as it was, every dataset and attribute."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from dtdata import schemas as S
+from dtdata.errors import ConfigError, StoreError
+from dtdata.io import robomimic as rm
+from dtdata.io.store import Store
+
+FORMATS = ("robomimic",)
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    store: Path
+    out: Path | None = None
+    source: str | None = None
+    file: str | None = None
+    task: str | None = None
+    format: str = "robomimic"
+    force: bool = False
+
+    def __post_init__(self) -> None:
+        if self.format not in FORMATS:
+            raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
+        if self.source is not None and self.source not in S.SOURCES:
+            raise ConfigError(f"--source must be one of {', '.join(S.SOURCES)}, got {self.source!r}")
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    path: Path
+    source_file: str
+    episodes: int
+    steps: int
+
+
+def pick_file(store: Store, task: str | None, source: str | None, name: str | None) -> tuple[str, dict[str, Any]]:
+    """The (task, file entry) that an export names, with a clear error when the choice is ambiguous."""
+    tasks = [task] if task else store.tasks
+    entries = [(t, f) for t in tasks for f in store.files(t)]
+    if name is not None:
+        entries = [(t, f) for t, f in entries if f["name"] == name]
+    if source is not None:
+        entries = [(t, f) for t, f in entries if f["source"] == source]
+    if not entries:
+        raise StoreError("holds no file that matches (see `dtdata info`)", file=store.path)
+    if len(entries) > 1:
+        names = ", ".join(f"{t}/{f['name']}" for t, f in entries)
+        raise ConfigError(f"several files match ({names}); choose one with --file, --source or --task")
+    return entries[0]
+
+
+def run(config: ExportConfig) -> ExportResult:
+    store = Store.open(config.store)
+    task, entry = pick_file(store, config.task, config.source, config.file)
+    out = Path(config.out) if config.out is not None else Path.cwd() / entry["name"]
+    if out.exists() and not config.force:
+        raise ConfigError(f"{out} exists; pass --force to replace it")
+    meta = rm.FileMeta(
+        root_attrs=rm.decode_attrs(entry["root_attrs"]),
+        data_attrs=rm.decode_attrs(entry["data_attrs"]),
+        masks={k: rm.decode_attr(v) for k, v in entry["masks"].items()},
+        demo_names=[],
+        extra={k: rm.decode_attr(v) for k, v in entry["extra"].items()},
+        extra_attrs={k: rm.decode_attrs(v) for k, v in entry["extra_attrs"].items()},
+    )
+    episodes = store.episodes(task).filter(source_file=entry["name"]).sort("demo_index")
+    steps = int(episodes["length"].sum())
+    rm.write_file(out, meta, iter_demos(store, task, entry, episodes))
+    return ExportResult(out, entry["name"], episodes.height, steps)
+
+
+def iter_demos(store: Store, task: str, entry: dict[str, Any], episodes) -> Iterator[rm.Demo]:
+    specs = store.column_specs(task)
+    ep_by_id = {row["episode"]: row for row in episodes.iter_rows(named=True)}
+    models: dict[str, str] = {}
+    columns = [c for c in specs if c in store.steps_schema(task).names]
+    for group in store.iter_part_row_groups(entry["part"]):
+        ids = group[S.EPISODE].to_numpy()
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(ids)], strict=True):
+            row = ep_by_id.get(int(ids[lo]))
+            if row is None:
+                raise StoreError("steps hold an episode the episodes table does not", file=entry["part"], episode=int(ids[lo]))
+            part = group.slice(lo, hi - lo)
+            yield _demo_from(store, task, row, part, specs, columns, models)
+
+
+def _demo_from(store, task, row, part: pa.Table, specs, columns, models) -> rm.Demo:
+    h5 = json.loads(row["h5_attrs"])
+    attrs = rm.decode_attrs(h5["attrs"])
+    if h5.get("model_file"):
+        sha = row["model_sha256"]
+        if sha not in models:
+            models[sha] = store.model_xml(task, sha)
+        xml = models[sha]
+        attrs_out = {"model_file": xml if h5["model_file"] == "str" else np.bytes_(xml.encode())}
+        attrs_out.update(attrs)
+        attrs = attrs_out
+    datasets = {}
+    for col in columns:
+        if col not in part.column_names:
+            continue
+        spec = specs[col]
+        datasets[spec.dataset] = column_to_numpy(part[col], spec)
+    return rm.Demo(
+        name=row["demo"],
+        attrs=attrs,
+        datasets=datasets,
+        dataset_attrs={k: rm.decode_attrs(v) for k, v in h5["dataset_attrs"].items()},
+        group_attrs={k: rm.decode_attrs(v) for k, v in h5["group_attrs"].items()},
+    )
+
+
+def column_to_numpy(col: pa.ChunkedArray | pa.Array, spec: S.ColumnSpec) -> np.ndarray:
+    """A steps column back to the (N, *shape) array it was, in its recorded dtype."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    n = len(arr)
+    if spec.width is None:
+        values = arr.to_numpy(zero_copy_only=False)
+    else:
+        values = arr.flatten().to_numpy(zero_copy_only=False).reshape(n, *spec.shape)
+    return values.astype(np.dtype(spec.dtype), copy=False)

@@ -1,0 +1,119 @@
+"""`dtdata info`: what a store or a robomimic file holds, as plain data the CLI renders."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dtdata import schemas as S
+from dtdata.errors import InputError
+from dtdata.io import robomimic as rm
+from dtdata.io.store import Store
+
+
+@dataclass(frozen=True)
+class InfoConfig:
+    path: Path
+
+
+@dataclass(frozen=True)
+class SourceInfo:
+    task: str
+    source: str
+    files: list[str]
+    episodes: int
+    steps: int
+    mean_length: float
+    success_rate: float | None  # from recorded rewards (file) or the quality columns (store); None if unknown
+
+
+@dataclass(frozen=True)
+class InfoResult:
+    path: Path
+    kind: str  # "store" | "hdf5"
+    sources: list[SourceInfo]
+    columns: dict[str, dict[str, Any]]  # task/column -> {dataset, dtype, shape}
+    filter_keys: dict[str, int]  # mask name -> episodes
+    rewards: dict[str, dict[str, Any]]  # task -> reward name -> parameters
+    selections: dict[str, dict[str, Any]] = field(default_factory=dict)  # task/name -> episodes, steps, definition
+    env: dict[str, str] = field(default_factory=dict)  # task -> env_name
+
+    def to_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        d = asdict(self)
+        d["path"] = str(self.path)
+        return d
+
+
+def run(config: InfoConfig) -> InfoResult:
+    path = Path(config.path)
+    if path.is_dir():
+        return _store_info(Store.open(path))
+    if not path.exists():
+        raise InputError("no such file or store", file=path)
+    return _file_info(path)
+
+
+def _file_info(path: Path) -> InfoResult:
+    from dtdata.pipelines.convert import detect_source
+
+    with rm.RobomimicReader(path) as reader:
+        meta = reader.meta
+        task = S.task_of(meta.env_args["env_name"])
+        source = detect_source(path, meta) or "?"
+        lengths, successes = [], []
+        for name in meta.demo_names:
+            f = reader.read_fields(name, ["actions", "rewards"])
+            if "actions" not in f:
+                raise InputError("missing dataset", file=path, episode=name, field="actions")
+            lengths.append(len(f["actions"]))
+            if "rewards" in f:
+                successes.append(bool((f["rewards"] >= 1.0).any()))
+        first = reader.describe_demo(meta.demo_names[0])
+    columns = {
+        f"{task}/{S.column_for_dataset(p)}": {"dataset": p, "dtype": dt, "shape": list(shape[1:])}
+        for p, (shape, dt) in sorted(first.items())
+    }
+    info = SourceInfo(
+        task, source, [path.name], len(lengths), int(sum(lengths)), float(np.mean(lengths)),
+        float(np.mean(successes)) if successes else None,
+    )
+    masks = {k: len(rm.mask_names(v)) for k, v in meta.masks.items()}
+    return InfoResult(path, "hdf5", [info], columns, masks, {}, env={task: meta.env_args["env_name"]})
+
+
+def _store_info(store: Store) -> InfoResult:
+    sources: list[SourceInfo] = []
+    columns: dict[str, dict[str, Any]] = {}
+    masks: dict[str, int] = {}
+    rewards: dict[str, dict[str, Any]] = {}
+    selections: dict[str, dict[str, Any]] = {}
+    env: dict[str, str] = {}
+    for task in store.tasks:
+        tm = store.task(task)
+        env[task] = tm["env_name"]
+        eps = store.episodes(task)
+        for src in sorted(eps["source"].unique().to_list(), key=_source_order):
+            sub = eps.filter(source=src)
+            succ = float(sub["success"].mean()) if "success" in sub.columns else None
+            files = [f["name"] for f in store.files(task, [src])]
+            sources.append(
+                SourceInfo(task, src, files, sub.height, int(sub["length"].sum()), float(sub["length"].mean()), succ)
+            )
+        for col, spec in tm["columns"].items():
+            columns[f"{task}/{col}"] = {"dataset": spec["dataset"], "dtype": spec["dtype"], "shape": spec["shape"]}
+        for keys in eps["filter_keys"].to_list():
+            for k in keys:
+                masks[k] = masks.get(k, 0) + 1
+        rewards[task] = dict(tm["rewards"])
+        for name, sel in tm.get("selections", {}).items():
+            selections[f"{task}/{name}"] = sel
+    return InfoResult(store.path, "store", sources, columns, dict(sorted(masks.items())), rewards, selections, env)
+
+
+def _source_order(src: str) -> int:
+    return S.SOURCES.index(src) if src in S.SOURCES else len(S.SOURCES)

@@ -1,0 +1,132 @@
+"""Column names, path templates, Arrow types and the manifest model of a dtdata store. Imports nothing of ours."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+FORMAT_NAME = "dtdata"
+FORMAT_VERSION = 1
+MANIFEST = "dtdata.json"
+EPISODES_FILE = "episodes.parquet"
+MODELS_FILE = "models.parquet"
+STEPS_DIR = "steps"
+SOURCES = ("ph", "mh", "mg")
+
+# steps columns
+EPISODE = "episode"
+STEP = "step"
+ACTION = "action"
+STATE = "state"
+REWARD = "reward"
+DONE = "done"
+SUCCESS = "success"
+REWARD_PREFIX = "reward."
+
+# robomimic dataset path <-> steps column, for the renamed ones; everything else maps "/" -> "."
+_DATASET_TO_COLUMN = {"actions": ACTION, "states": STATE, "rewards": REWARD, "dones": DONE}
+_COLUMN_TO_DATASET = {v: k for k, v in _DATASET_TO_COLUMN.items()}
+STEP_KEY_COLUMNS = (EPISODE, STEP)
+
+
+def column_for_dataset(path: str) -> str:
+    return _DATASET_TO_COLUMN.get(path, path.replace("/", "."))
+
+
+def reward_column(name: str) -> str:
+    """`semi-sparse` -> `reward.semi_sparse`."""
+    return REWARD_PREFIX + name.replace("-", "_")
+
+
+def return_column(name: str) -> str:
+    return "return." + name.replace("-", "_")
+
+
+def percentile_column(name: str) -> str:
+    return "percentile." + name.replace("-", "_")
+
+
+# episodes columns
+EP_COLUMNS = (
+    "episode", "task", "source", "demo", "demo_index", "source_file", "length",
+    "filter_keys", "model_sha256", "ep_meta", "h5_attrs",
+)
+
+
+def task_dir(task: str) -> str:
+    return task
+
+
+def steps_part_path(task: str, source: str, part: int) -> str:
+    """Relative path of one steps part file."""
+    return f"{task}/{STEPS_DIR}/source={source}/part-{part:05d}.parquet"
+
+
+def arrow_type_for(dtype: np.dtype, width: int | None) -> pa.DataType:
+    """Arrow type of a steps column: a scalar per step, or a fixed-size list of `width` values."""
+    base = pa.from_numpy_dtype(np.dtype(dtype))
+    return base if width is None else pa.list_(base, width)
+
+
+EPISODES_BASE_SCHEMA = pa.schema(
+    [
+        ("episode", pa.int64()),
+        ("task", pa.string()),
+        ("source", pa.string()),
+        ("demo", pa.string()),
+        ("demo_index", pa.int64()),
+        ("source_file", pa.string()),
+        ("length", pa.int64()),
+        ("filter_keys", pa.list_(pa.string())),
+        ("model_sha256", pa.string()),
+        ("ep_meta", pa.string()),
+        ("h5_attrs", pa.string()),  # every demo attribute but model_file, losslessly encoded (JSON)
+    ]
+)
+
+MODELS_SCHEMA = pa.schema([("model_sha256", pa.string()), ("model_xml", pa.string())])
+
+
+@dataclass(frozen=True)
+class ColumnSpec:
+    """How one robomimic dataset of a demo is held in the steps table."""
+
+    column: str
+    dataset: str  # path relative to the demo group
+    dtype: str  # numpy dtype string, as recorded
+    shape: tuple[int, ...]  # per-step shape, () for scalars
+
+    @property
+    def width(self) -> int | None:
+        return int(np.prod(self.shape)) if self.shape else None
+
+    @property
+    def arrow_type(self) -> pa.DataType:
+        return arrow_type_for(np.dtype(self.dtype), self.width)
+
+    def to_dict(self) -> dict:
+        return {"column": self.column, "dataset": self.dataset, "dtype": self.dtype, "shape": list(self.shape)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ColumnSpec:
+        return cls(d["column"], d["dataset"], d["dtype"], tuple(d["shape"]))
+
+
+#: store task name -> robosuite env_name (robomimic's tasks)
+TASKS = {
+    "lift": "Lift",
+    "can": "PickPlaceCan",
+    "square": "NutAssemblySquare",
+    "transport": "TwoArmTransport",
+    "tool_hang": "ToolHang",
+}
+
+
+def task_of(env_name: str) -> str:
+    """The store's task folder for a robosuite env name; unknown envs get their lower-cased name."""
+    for task, name in TASKS.items():
+        if name == env_name:
+            return task
+    return env_name.lower()

@@ -1,0 +1,292 @@
+"""robosuite environments from robomimic env_args, and the few simulator operations dtdata builds on.
+
+Owns: the task table, the env_args dtdata writes, translating pre-1.5 controller configs, building an env,
+loading a recorded model XML (with a small cache of compiled models), setting a flattened state, reading
+robomimic's low-dim observations, and stepping the last recorded action to get the unstored final state.
+
+robosuite and MuJoCo are imported inside the functions: importing this module costs nothing.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import logging
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+
+from dtdata.errors import SimulationError
+
+log = logging.getLogger(__name__)
+
+TASKS: dict[str, str] = {
+    "lift": "Lift",
+    "can": "PickPlaceCan",
+    "square": "NutAssemblySquare",
+    "transport": "TwoArmTransport",
+    "tool_hang": "ToolHang",
+}
+_ENV_TO_TASK = {env_name: task for task, env_name in TASKS.items()}
+
+ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+
+# Keys each robosuite 1.5.2 arm controller reads (its __init__ arguments, the factory's and the robot's);
+# anything else in a part config reaches the controller's **kwargs and does nothing.
+_FACTORY_KEYS = {"type", "interpolation", "ramp_ratio", "gripper", "part_name", "naming_prefix", "ndim"}
+_GAINS = {"input_max", "input_min", "output_max", "output_min", "policy_freq", "lite_physics"}
+_PART_KEYS: dict[str, set[str]] = {
+    "OSC_POSE": _GAINS
+    | {"kp", "damping_ratio", "impedance_mode", "kp_limits", "damping_ratio_limits", "position_limits",
+       "orientation_limits", "input_type", "input_ref_frame", "uncouple_pos_ori"},
+    "JOINT_POSITION": _GAINS
+    | {"kp", "kd", "damping_ratio", "impedance_mode", "kp_limits", "damping_ratio_limits", "qpos_limits",
+       "input_type", "use_torque_compensation"},
+    "JOINT_VELOCITY": _GAINS | {"kp", "velocity_limits"},
+    "JOINT_TORQUE": _GAINS | {"torque_limits"},
+    "IK_POSE": {"robot_name", "eef_rot_offset", "bullet_server_id", "policy_freq", "load_urdf", "ik_pos_limit",
+                "ik_ori_limit", "converge_steps", "kp", "kv", "control_delta", "nullspace_joint_weights",
+                "ik_integration_dt", "ik_pseudo_inverse_damping", "ik_max_dq", "lite_physics"},
+}
+_PART_KEYS["OSC_POSITION"] = _PART_KEYS["OSC_POSE"]
+_COMPOSITE_TYPES = {"BASIC", "HYBRID_MOBILE_BASE", "WHOLE_BODY_IK", "WHOLE_BODY_MINK_IK"}
+
+_MODEL_CACHE_SIZE = 8
+_model_cache: OrderedDict[str, Any] = OrderedDict()  # sha256 of processed XML -> compiled mujoco.MjModel
+
+
+def task_of(env_name: str) -> str:
+    """The task name of a robosuite env_name; unknown env names become their lower-case selves."""
+    return _ENV_TO_TASK.get(env_name, env_name.lower())
+
+
+def default_env_args(task: str, *, reward_shaping: bool) -> dict[str, Any]:
+    """The env_args dtdata records for `task`, in the shape robomimic's EnvRobosuite.serialize() writes."""
+    if task not in TASKS:
+        raise SimulationError(f"unknown task {task!r} (known: {', '.join(TASKS)})", field="task")
+    import robosuite
+    from robosuite.controllers import load_composite_controller_config
+
+    controller = load_composite_controller_config(controller="BASIC", robot="Panda")
+    env_kwargs: dict[str, Any] = {
+        "has_renderer": False,
+        "has_offscreen_renderer": False,
+        "ignore_done": True,
+        "use_object_obs": True,
+        "use_camera_obs": False,
+        "camera_depths": False,
+        "control_freq": 20,
+        "controller_configs": controller,
+        "robots": ["Panda"],
+        "reward_shaping": bool(reward_shaping),
+        "reward_scale": 1.0,
+        "render_gpu_device_id": 0,
+    }
+    if task == "transport":
+        env_kwargs["robots"] = ["Panda", "Panda"]
+        env_kwargs["env_configuration"] = "single-arm-opposed"
+    return {
+        "env_name": TASKS[task],
+        "env_version": robosuite.__version__,
+        "type": ROBOSUITE_ENV_TYPE,
+        "env_kwargs": env_kwargs,
+    }
+
+
+def translate_controller_config(cfg: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """A controller config robosuite 1.5 accepts, and the keys of `cfg` it will ignore.
+
+    Pre-1.5 env_args hold one flat part config (`{"type": "OSC_POSE", "damping": 1, ...}`), which robosuite 1.5
+    refuses; it is wrapped as the right arm of a BASIC composite controller with the default gripper. Keys
+    that 1.5 renamed or dropped (damping -> damping_ratio, control_delta -> input_type, ...) are kept but have
+    no effect, so they are reported. Composite configs pass through unchanged.
+    """
+    if not isinstance(cfg, dict) or "type" not in cfg:
+        raise SimulationError("controller config has no 'type'", field="env_args.env_kwargs.controller_configs")
+    if "body_parts" in cfg or cfg["type"] in _COMPOSITE_TYPES:
+        return copy.deepcopy(cfg), []
+    kind = cfg["type"]
+    if kind not in _PART_KEYS:
+        raise SimulationError(
+            f"unknown controller type {kind!r}", field="env_args.env_kwargs.controller_configs.type"
+        )
+    ignored = sorted(k for k in cfg if k not in _PART_KEYS[kind] and k not in _FACTORY_KEYS)
+    part = copy.deepcopy(cfg)
+    part.setdefault("gripper", {"type": "GRIP"})
+    part.setdefault("interpolation", None)  # the factory reads it unconditionally
+    part.setdefault("ramp_ratio", 0.2)
+    return {"type": "BASIC", "body_parts": {"right": part}}, ignored
+
+
+def _env_kwargs(env_args: dict[str, Any]) -> dict[str, Any]:
+    kwargs = copy.deepcopy(env_args.get("env_kwargs", {}))
+    configs = kwargs.get("controller_configs")
+    if configs is not None:
+        many = isinstance(configs, list)
+        translated = []
+        for cfg in configs if many else [configs]:
+            new, ignored = translate_controller_config(cfg)
+            if ignored:
+                log.warning(
+                    "controller config %s: robosuite %s ignores %s", cfg.get("type"), "1.5", ", ".join(ignored)
+                )
+            translated.append(new)
+        kwargs["controller_configs"] = translated if many else translated[0]
+    return kwargs
+
+
+def make_env(
+    env_args: dict[str, Any],
+    *,
+    render: bool = False,
+    camera: str = "agentview",
+    image_size: int = 84,
+    **overrides: Any,
+) -> Any:
+    """A robosuite env built from robomimic env_args; `overrides` replace env_kwargs entries (seed, horizon...).
+
+    With `render`, an offscreen renderer is attached for `render_frame`; camera observations stay off so that
+    env.step does not render every step.
+    """
+    if env_args.get("type", ROBOSUITE_ENV_TYPE) != ROBOSUITE_ENV_TYPE:
+        raise SimulationError(f"not a robosuite env_args (type {env_args.get('type')!r})", field="env_args.type")
+    env_name = env_args.get("env_name")
+    import robosuite
+
+    if env_name not in robosuite.ALL_ENVIRONMENTS:
+        raise SimulationError(f"robosuite has no environment {env_name!r}", field="env_args.env_name")
+    kwargs = _env_kwargs(env_args)
+    kwargs.update(has_renderer=False, ignore_done=True, use_camera_obs=False)
+    if render:
+        kwargs.update(has_offscreen_renderer=True, camera_names=[camera],
+                      camera_heights=image_size, camera_widths=image_size)
+    else:
+        kwargs["has_offscreen_renderer"] = False
+    kwargs.update(overrides)
+    try:
+        env = robosuite.make(env_name, **kwargs)
+    except TypeError as exc:
+        raise SimulationError(f"robosuite rejects the env_kwargs ({exc})", field="env_args.env_kwargs") from exc
+    # robomimic turns these on for every robosuite v1 env; in 1.5 they are on already, but older
+    # env definitions may not be.
+    for name in env.observation_names:
+        if "joint_pos" in name or "eef_vel" in name:
+            env.modify_observable(observable_name=name, attribute="active", modifier=True)
+    return env
+
+
+def render_frame(env: Any, camera: str = "agentview", size: int = 84) -> np.ndarray:
+    """An upright (size, size, 3) uint8 frame of the current state; the env must be made with render=True."""
+    if not getattr(env, "has_offscreen_renderer", False):
+        raise SimulationError("env was made without a renderer (make_env(..., render=True))", field="render")
+    return np.ascontiguousarray(env.sim.render(width=size, height=size, camera_name=camera)[::-1])
+
+
+def edit_model_xml(env: Any, xml: str | bytes) -> str:
+    """A recorded model_file with its robosuite asset paths rewritten for the local robosuite install."""
+    if isinstance(xml, bytes | np.bytes_):
+        xml = bytes(xml).decode()
+    try:
+        return env.edit_model_xml(xml)
+    except Exception as exc:  # ElementTree raises its own ParseError, robosuite AttributeError on odd XML
+        raise SimulationError(f"model_file is not a robosuite model XML ({exc})", field="model_file") from exc
+
+
+def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
+    """Load a recorded model XML into `env` and reset its data: robomimic's reset_to({"model": ...}).
+
+    Equivalent to env.reset_from_xml_string(edit_model_xml(env, xml)) followed by sim.reset(). With `cache`,
+    compiled models are kept by the sha256 of the processed XML, so demos sharing a model skip the compile.
+    """
+    import mujoco
+    from robosuite.utils.binding_utils import MjSim
+
+    processed = edit_model_xml(env, xml)
+    for processor in env._xml_processors:  # what robosuite's _initialize_sim applies before compiling
+        processed = processor(processed)
+    key = hashlib.sha256(processed.encode()).hexdigest()
+    model = _model_cache.get(key) if cache else None
+    if model is None:
+        try:
+            model = mujoco.MjModel.from_xml_string(processed)
+        except ValueError as exc:
+            raise SimulationError(f"MuJoCo cannot compile model_file ({exc})", field="model_file") from exc
+        if cache:
+            _model_cache[key] = model
+            while len(_model_cache) > _MODEL_CACHE_SIZE:
+                _model_cache.popitem(last=False)
+    else:
+        _model_cache.move_to_end(key)
+    # robosuite's reset_from_xml_string, with the compiled model in place of its compile step. The copy keeps
+    # the cached model clean of anything the env writes into its model (site colours, ...).
+    env.close()
+    env.deterministic_reset = True
+    env.sim = MjSim(copy.copy(model))
+    env.sim.forward()
+    env.initialize_time(env.control_freq)
+    env.reset()
+    env.deterministic_reset = False
+    env.sim.reset()
+
+
+def clear_model_cache() -> None:
+    _model_cache.clear()
+
+
+def state_width(env: Any) -> int:
+    """Width of a flattened MuJoCo state of `env`'s model: [time, qpos, qvel]."""
+    return 1 + int(env.sim.model.nq) + int(env.sim.model.nv)
+
+
+def set_state(env: Any, state: np.ndarray) -> None:
+    """Set a flattened [time, qpos, qvel] state and forward, so that derived quantities match it."""
+    state = np.asarray(state, dtype=np.float64)
+    width = state_width(env)
+    if state.ndim != 1 or state.shape[0] != width:
+        raise SimulationError(
+            f"state has shape {state.shape}, the model needs ({width},) = 1 + nq {env.sim.model.nq} "
+            f"+ nv {env.sim.model.nv}; wrong model_file or env_args?",
+            field="states",
+        )
+    env.sim.set_state_from_flattened(state)
+    env.sim.forward()
+
+
+def get_state(env: Any) -> np.ndarray:
+    """The flattened [time, qpos, qvel] state, as robomimic records it."""
+    return np.array(env.sim.get_state().flatten())
+
+
+def observe(env: Any) -> dict[str, np.ndarray]:
+    """robomimic's low-dim observation of the current (forwarded) state.
+
+    `object` is robosuite's object-state; every robot key is kept except proprio-state. Some sensors read
+    other sensors' values from the observation cache (object-to-eef poses), which after a reset or restore is
+    empty or holds an older state: two forced passes make every entry describe the current state.
+    """
+    env._update_observables(force=True)
+    env._update_observables(force=True)
+    raw = env._get_observations()
+    out: dict[str, np.ndarray] = {"object": np.array(raw["object-state"])}
+    for robot in env.robots:
+        prefix = robot.robot_model.naming_prefix
+        for key, value in raw.items():
+            if key.startswith(prefix) and key not in out and not key.endswith("proprio-state"):
+                out[key] = np.array(value)
+    return out
+
+
+def step_to_next_state(env: Any, state: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """The state after `action` from `state`: how relabelling gets the unstored final state s_N.
+
+    After a model load or set_state the part controllers still hold the pose of their last update
+    (`new_update` False), so the step would aim from there; marking them stale makes the stepped state match
+    the recorded rollout to ~1e-5.
+    """
+    set_state(env, state)
+    for robot in env.robots:
+        for controller in robot.composite_controller.part_controllers.values():
+            controller.new_update = True
+    env.step(np.asarray(action, dtype=np.float64))
+    return get_state(env)
