@@ -37,8 +37,12 @@ class ModelOptions:
 
 def _common(state_dim: int, act_dim: int, options: ModelOptions) -> dict:
     return dict(
-        state_dim=state_dim, act_dim=act_dim, head=options.head, tokens=options.tokens,
-        dropout=options.dropout, **SIZES[options.size],
+        state_dim=state_dim,
+        act_dim=act_dim,
+        head=options.head,
+        tokens=options.tokens,
+        dropout=options.dropout,
+        **SIZES[options.size],
     )
 
 
@@ -50,18 +54,33 @@ def _bc_context(name: str, options: ModelOptions) -> int:
 
 def build_dt(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
     context = DEFAULT_DT_CONTEXT if options.context is None else options.context
-    return ModelConfig(context=context, use_rtg=True, use_prev_action=True, use_timestep=True,
-                       **_common(state_dim, act_dim, options))
+    return ModelConfig(
+        context=context,
+        use_rtg=True,
+        use_prev_action=True,
+        use_timestep=True,
+        **_common(state_dim, act_dim, options),
+    )
 
 
 def build_bc(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
-    return ModelConfig(context=_bc_context("bc", options), use_rtg=False, use_prev_action=False,
-                       use_timestep=False, **_common(state_dim, act_dim, options))
+    return ModelConfig(
+        context=_bc_context("bc", options),
+        use_rtg=False,
+        use_prev_action=False,
+        use_timestep=False,
+        **_common(state_dim, act_dim, options),
+    )
 
 
 def build_bc_action(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
-    return ModelConfig(context=_bc_context("bc-action", options), use_rtg=False, use_prev_action=True,
-                       use_timestep=False, **_common(state_dim, act_dim, options))
+    return ModelConfig(
+        context=_bc_context("bc-action", options),
+        use_rtg=False,
+        use_prev_action=True,
+        use_timestep=False,
+        **_common(state_dim, act_dim, options),
+    )
 
 
 MODELS: dict[str, Callable[[int, int, ModelOptions], ModelConfig]] = {

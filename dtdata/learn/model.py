@@ -12,7 +12,8 @@ Token layouts:
   prediction, is not built.
 
 Padding: real steps attend only to real steps at or before them (causal mask AND key mask), and each token
-may always attend to itself, so rows of padded queries are never empty (an all-masked SDPA row gives NaN).
+may always attend to itself, so rows of padded queries are never empty (an all-masked SDPA row is NaN on some
+backends and versions).
 Padded inputs are also replaced by zeros before embedding, so garbage there cannot reach any output.
 """
 
@@ -55,7 +56,16 @@ class ModelConfig:
     max_timestep: int = 1000  # steps >= this share the last timestep embedding
 
     def __post_init__(self) -> None:
-        for name in ("state_dim", "act_dim", "context", "d_model", "n_layer", "n_head", "d_ff", "max_timestep"):
+        for name in (
+            "state_dim",
+            "act_dim",
+            "context",
+            "d_model",
+            "n_layer",
+            "n_head",
+            "d_ff",
+            "max_timestep",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -153,7 +163,11 @@ class SelfAttention(nn.Module):
         k = k.view(B, T, self.n_head, C // self.n_head).transpose(1, 2)  # [B, H, T, C/H]
         v = v.view(B, T, self.n_head, C // self.n_head).transpose(1, 2)  # [B, H, T, C/H]
         y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0,
+            q,
+            k,
+            v,
+            attn_mask=attn_mask,
+            dropout_p=self.dropout if self.training else 0.0,
             is_causal=attn_mask is None,
         )  # [B, H, T, C/H]
         y = y.transpose(1, 2).contiguous().view(B, T, C)  # [B, T, C]

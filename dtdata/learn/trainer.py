@@ -65,7 +65,9 @@ class TrainConfig:
             try:
                 torch.device(self.device)
             except RuntimeError as e:
-                raise ValueError(f"device must be 'auto' or a torch device such as 'cpu' or 'cuda:0', got {self.device!r}") from e
+                raise ValueError(
+                    f"device must be 'auto' or a torch device such as 'cpu' or 'cuda:0', got {self.device!r}"
+                ) from e
 
 
 @dataclass(frozen=True)
@@ -101,14 +103,23 @@ def resolve_device(name: str) -> torch.device:
 def target_return_stats(data: EpisodeArrays) -> dict[str, float]:
     returns = episode_returns(data.rewards, data.offsets)  # [n_episodes]
     p50, p90, p95 = np.percentile(returns, [50, 90, 95])
-    return {"p50": float(p50), "p90": float(p90), "p95": float(p95), "max": float(returns.max()),
-            "mean": float(returns.mean())}
+    return {
+        "p50": float(p50),
+        "p90": float(p90),
+        "p95": float(p95),
+        "max": float(returns.max()),
+        "mean": float(returns.mean()),
+    }
 
 
 @contextmanager
 def _reproducible(seed: int, device: torch.device) -> Iterator[None]:
     """Seed torch without disturbing the caller's RNG state; deterministic kernels on CPU."""
-    devices = [] if device.type != "cuda" else [device.index if device.index is not None else torch.cuda.current_device()]
+    devices = (
+        []
+        if device.type != "cuda"
+        else [device.index if device.index is not None else torch.cuda.current_device()]
+    )
     was_deterministic = torch.are_deterministic_algorithms_enabled()
     was_warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
     with torch.random.fork_rng(devices=devices):
@@ -222,20 +233,29 @@ def train(
         curve = _fit(policy, sampler, cfg, device, progress)
     target = target_return_stats(data)
     checkpoint_path, metrics_path = out_dir / CHECKPOINT_NAME, out_dir / METRICS_NAME
-    _save_checkpoint(checkpoint_path, {
-        "format": CHECKPOINT_FORMAT,
-        "model": policy.state_dict(),
-        "model_config": asdict(model_config),
-        "normalizer": normalizer.to_dict(),
-        "rtg_scale": float(rtg_scale),
-        "target_return": target,
-        "train_config": asdict(cfg),
-    })
+    _save_checkpoint(
+        checkpoint_path,
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model": policy.state_dict(),
+            "model_config": asdict(model_config),
+            "normalizer": normalizer.to_dict(),
+            "rtg_scale": float(rtg_scale),
+            "target_return": target,
+            "train_config": asdict(cfg),
+        },
+    )
     _write_metrics(metrics_path, np.arange(1, cfg.steps + 1), curve)
     return TrainResult(
-        checkpoint_path=checkpoint_path, metrics_path=metrics_path, steps=cfg.steps, final_loss=curve.last_mean,
-        elapsed_s=float(curve.elapsed_s[-1]), device=str(device), n_params=policy.n_params(),
-        target_return=target, policy=policy,
+        checkpoint_path=checkpoint_path,
+        metrics_path=metrics_path,
+        steps=cfg.steps,
+        final_loss=curve.last_mean,
+        elapsed_s=float(curve.elapsed_s[-1]),
+        device=str(device),
+        n_params=policy.n_params(),
+        target_return=target,
+        policy=policy,
     )
 
 
@@ -243,7 +263,9 @@ def load_policy(checkpoint_path: Path, device: str = "cpu") -> tuple[Policy, Pol
     """Rebuild the trained Policy (in eval mode, on `device`) and its metadata from a checkpoint."""
     payload = torch.load(Path(checkpoint_path), map_location=resolve_device(device), weights_only=True)
     if payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{checkpoint_path}: checkpoint format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+        raise ValueError(
+            f"{checkpoint_path}: checkpoint format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}"
+        )
     model_config = ModelConfig(**payload["model_config"])
     policy = Policy(model_config).to(resolve_device(device))
     policy.load_state_dict(payload["model"])

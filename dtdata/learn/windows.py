@@ -51,10 +51,14 @@ class EpisodeArrays:
         if not np.issubdtype(o.dtype, np.integer):
             raise ValueError(f"offsets must be integers; got dtype {o.dtype}")
         if o[0] != 0 or o[-1] != total:
-            raise ValueError(f"offsets must start at 0 and end at {total} (the row count); got {o[0]} .. {o[-1]}")
+            raise ValueError(
+                f"offsets must start at 0 and end at {total} (the row count); got {o[0]} .. {o[-1]}"
+            )
         if np.any(np.diff(o) <= 0):
             bad = int(np.flatnonzero(np.diff(o) <= 0)[0])
-            raise ValueError(f"offsets must be strictly increasing (no empty episodes); episode {bad} is empty")
+            raise ValueError(
+                f"offsets must be strictly increasing (no empty episodes); episode {bad} is empty"
+            )
 
     @property
     def n_episodes(self) -> int:

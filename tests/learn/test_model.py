@@ -24,7 +24,7 @@ def batch(seed: int = 0, pad: tuple[int, ...] = (0, 2, 5, 0)) -> dict[str, torch
     mask = torch.ones(B, K, dtype=torch.bool)
     for b, p in enumerate(pad):
         mask[b, :p] = False
-    timesteps = (torch.arange(K)[None] - torch.tensor(pad)[:, None] + torch.tensor([10, 0, 0, 3])[:, None])
+    timesteps = torch.arange(K)[None] - torch.tensor(pad)[:, None] + torch.tensor([10, 0, 0, 3])[:, None]
     m = mask[..., None]
     return {
         "states": torch.randn(B, K, S, generator=g) * m,
@@ -114,8 +114,8 @@ def test_padding_changes_neither_loss_nor_real_outputs(tokens: str) -> None:
     b = batch()
     dirty = with_garbage_in_padding(b)
     real = b["mask"]
+    assert torch.isfinite(policy(**inputs(dirty))).all()  # padded rows too
     clean_out, dirty_out = policy(**inputs(b))[real], policy(**inputs(dirty))[real]
-    assert torch.isfinite(dirty_out).all()
     torch.testing.assert_close(clean_out, dirty_out, rtol=0, atol=0)
     torch.testing.assert_close(policy.loss(b), policy.loss(dirty), rtol=0, atol=0)
     torch.testing.assert_close(policy.act(**inputs(b)), policy.act(**inputs(dirty)), rtol=0, atol=0)
@@ -152,7 +152,13 @@ def test_dropout_off_in_act() -> None:
 def test_baseline_registry() -> None:
     assert set(MODELS) == {"dt", "bc", "bc-action"}
     dt = build_model_config("dt", S, A, ModelOptions(context=8, head="deterministic", size="large"))
-    assert (dt.context, dt.use_rtg, dt.use_prev_action, dt.head, dt.d_model) == (8, True, True, "deterministic", 512)
+    assert (dt.context, dt.use_rtg, dt.use_prev_action, dt.head, dt.d_model) == (
+        8,
+        True,
+        True,
+        "deterministic",
+        512,
+    )
     bc = build_model_config("bc", S, A, ModelOptions())
     assert (bc.context, bc.use_rtg, bc.use_prev_action, bc.use_timestep) == (1, False, False, False)
     bca = build_model_config("bc-action", S, A, ModelOptions())

@@ -37,9 +37,14 @@ def reference_window(data: EpisodeArrays, norm: Normalizer, rtg: np.ndarray, epi
     """One window the obvious way: a Python loop over its K positions."""
     start = data.offsets[episode]
     S, A = data.states.shape[1], data.actions.shape[1]
-    out = {"states": np.zeros((K, S), np.float32), "actions": np.zeros((K, A), np.float32),
-           "prev_actions": np.zeros((K, A), np.float32), "rtg": np.zeros((K, 1), np.float32),
-           "timesteps": np.zeros(K, np.int64), "mask": np.zeros(K, bool)}
+    out = {
+        "states": np.zeros((K, S), np.float32),
+        "actions": np.zeros((K, A), np.float32),
+        "prev_actions": np.zeros((K, A), np.float32),
+        "rtg": np.zeros((K, 1), np.float32),
+        "timesteps": np.zeros(K, np.int64),
+        "mask": np.zeros(K, bool),
+    }
     for j in range(K):
         t = end - (K - 1) + j
         if t < 0:
@@ -138,18 +143,31 @@ def test_prev_actions_zero_at_episode_start_and_padding_zero() -> None:
 
 @pytest.mark.parametrize(
     "offsets, message",
-    [([0, 3, 3, 10], "strictly increasing"), ([1, 5, 10], "start at 0"), ([0, 5, 9], "end at 10"), ([0], "at least one")],
+    [
+        ([0, 3, 3, 10], "strictly increasing"),
+        ([1, 5, 10], "start at 0"),
+        ([0, 5, 9], "end at 10"),
+        ([0], "at least one"),
+    ],
 )
 def test_episode_arrays_validate_offsets(offsets: list[int], message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        EpisodeArrays(np.zeros((10, 2), np.float32), np.zeros((10, 1), np.float32), np.zeros(10, np.float32),
-                      np.array(offsets, np.int64))
+        EpisodeArrays(
+            np.zeros((10, 2), np.float32),
+            np.zeros((10, 1), np.float32),
+            np.zeros(10, np.float32),
+            np.array(offsets, np.int64),
+        )
 
 
 def test_episode_arrays_validate_rows() -> None:
     with pytest.raises(ValueError, match="same number of rows"):
-        EpisodeArrays(np.zeros((10, 2), np.float32), np.zeros((9, 1), np.float32), np.zeros(10, np.float32),
-                      np.array([0, 10]))
+        EpisodeArrays(
+            np.zeros((10, 2), np.float32),
+            np.zeros((9, 1), np.float32),
+            np.zeros(10, np.float32),
+            np.array([0, 10]),
+        )
 
 
 def test_normalizer_round_trip_and_constant_dims() -> None:
@@ -178,7 +196,9 @@ def test_rollout_context_builds_the_training_windows() -> None:
         online = ctx.observe(data.states[rows])
         offline = sampler.windows_at(episodes, np.full(len(episodes), t))
         for name in ("states", "prev_actions", "timesteps", "mask"):
-            np.testing.assert_array_equal(getattr(online, name), getattr(offline, name), err_msg=f"{name} t={t}")
+            np.testing.assert_array_equal(
+                getattr(online, name), getattr(offline, name), err_msg=f"{name} t={t}"
+            )
         np.testing.assert_allclose(online.rtg, offline.rtg, rtol=1e-5, atol=1e-5)
         ctx.record(data.actions[rows], data.rewards[rows])
 
