@@ -168,6 +168,52 @@ def export(
     out.print(f"wrote {result.path} ({result.episodes} demos, {result.steps} steps) from {result.source_file}")
 
 
+# --- relabel ------------------------------------------------------------------------------------------------
+
+
+@app.command()
+def relabel(
+    store: Annotated[Path, typer.Argument(help="Store folder.")],
+    reward: Annotated[str, typer.Option(help="all, dense, sparse, semi-sparse, or a comma-separated list.")] = "all",
+    horizon: Annotated[int, typer.Option(help="Semi-sparse H: the success bonus is max(H - t* - 1, 0).")] = 500,
+    base: Annotated[str, typer.Option(help="Semi-sparse base reward: dense, sparse or zero.")] = "dense",
+    workers: Annotated[int, typer.Option(help="Worker processes, one env each.")] = 1,
+    engine: Annotated[str, typer.Option(help="local (process pool).")] = "local",
+    strict: Annotated[float | None, typer.Option(
+        help="Fail if any episode's recomputed obs deviate from the recorded ones by more than this.")] = None,
+    fidelity: Annotated[bool, typer.Option(help="Compare recomputed obs with the recorded ones.")] = True,
+    as_json: JsonOpt = False,
+) -> None:
+    """Recompute rewards by replaying the recorded MuJoCo states, and check the replay against the recording."""
+    from dtdata.pipelines import relabel as pipeline
+    from dtdata.rewards import RewardParams
+
+    def go():
+        config = pipeline.RelabelConfig(
+            store, pipeline.parse_rewards(reward), RewardParams(horizon, base), workers, engine,
+            strict=strict, fidelity=fidelity,
+        )
+        with _progress(not as_json) as progress:
+            return pipeline.run(config, progress)
+
+    result = _call(go)
+    if as_json:
+        _print_json({"store": str(result.store), "tasks": [
+            {**t.__dict__, "states_per_s": t.states_per_s} for t in result.tasks]})
+        return
+    rows = []
+    for t in result.tasks:
+        if t.up_to_date:
+            rows.append([t.task, ", ".join(t.rewards), "up to date", "", "", "", "", "", ""])
+            continue
+        rows.append([t.task, ", ".join(t.rewards), t.episodes, t.states, f"{t.states_per_s:,.0f}",
+                     " ".join(f"{k} {v:.1e}" for k, v in t.max_obs_err.items()) or "-", t.diverged,
+                     t.reward_mismatch_episodes, t.done_mismatch_episodes])
+    out.print(_table(f"relabelled {result.store}", [
+        "task", "rewards", "episodes", "states", "states/s", "max obs error", "diverged",
+        "recorded reward disagrees", "recorded done disagrees"], rows))
+
+
 # --- info / validate ----------------------------------------------------------------------------------------
 
 
@@ -217,6 +263,83 @@ def validate(
         out.print(f"{result.kind} {path}: {result.episodes} episodes, {len(result.problems)} problems")
     if not result.ok:
         raise typer.Exit(1)
+
+
+# --- quality / select ---------------------------------------------------------------------------------------
+
+
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:,.2f}"
+
+
+@app.command()
+def quality(
+    store: Annotated[Path, typer.Argument(help="Store folder.")],
+    reward: Annotated[list[str] | None, typer.Option(
+        "--reward", help="Reward to rank by, repeatable: a relabelled one (dense, sparse, semi-sparse) or `recorded` "
+        "(the recorded reward column). Default (or all): every relabelled reward.")] = None,
+    task: Annotated[str | None, typer.Option(help="Only this task (default: every task).")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Rank episodes: return, success, success_step and percentile per episode into episodes.parquet; a table per
+    source and the rank correlations that show whether a reward ranks PH above MH above MG."""
+    from dtdata.pipelines import quality as pipeline
+
+    result = _call(lambda: pipeline.run(pipeline.QualityConfig(store, tuple(reward or ()), task)))
+    if as_json:
+        _print_json(result.to_dict())
+        return
+    cols = ["source", "episodes", "success", "mean length", "return p10", "return p50", "return p90", "mean pct"]
+    for t, rewards in result.rewards.items():
+        for r in rewards:
+            rows = [[s.source, s.episodes, _pct(s.success_rate), f"{s.mean_length:.1f}", _num(s.return_p10),
+                     _num(s.return_p50), _num(s.return_p90), f"{s.mean_percentile:.0f}"]
+                    for s in result.sources if s.task == t and s.reward == r]
+            out.print(_table(f"{t}: {r} return by source", cols, rows))
+    out.print(_table("Spearman ρ of the return with success, with -length among successes, with the tier "
+                     "(ph > mh > mg)", ["task", "reward", "episodes", "successes", "ρ success", "ρ -length",
+                                        "ρ tier"],
+                     [[k.task, k.reward, k.episodes, k.successes, _num(k.rho_success), _num(k.rho_speed),
+                       _num(k.rho_tier)] for k in result.rankings]))
+
+
+@app.command(name="select")
+def select_episodes(
+    store: Annotated[Path, typer.Argument(help="Store folder.")],
+    top: Annotated[str | None, typer.Option(
+        help="Share to keep: 10%, 0.1 or 10 (= 10%). Taken among the episodes that pass --where, --sources and "
+        "--mask, per task.")] = None,
+    by: Annotated[str, typer.Option(
+        help="trajectories: the max(1, floor(X·n)) best episodes; steps (the DT paper's %BC): best whole episodes "
+        "while their steps stay within X of the candidates' steps. Ties by lower episode id.")] = "trajectories",
+    reward: Annotated[str, typer.Option(help="Return to rank by: dense, sparse, semi-sparse or recorded.")] = "semi-sparse",
+    name: Annotated[str | None, typer.Option(
+        help="Filter key to store the selection under (default from --top: top10, top10-steps).")] = None,
+    where: Annotated[str | None, typer.Option(
+        help="Condition over episode columns, e.g. 'source == \"mh\" and success', '\"better\" in filter_keys', "
+        "'percentile.dense >= 50'.")] = None,
+    sources: Annotated[str | None, typer.Option(help="Only these sources, comma-separated: ph,mh.")] = None,
+    mask: Annotated[list[str] | None, typer.Option(
+        "--mask", help="Filter key the episodes must carry (a robomimic mask such as better, or a selection); "
+        "repeatable.")] = None,
+    task: Annotated[str | None, typer.Option(help="Only this task (default: every task).")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Select episodes (%BC's top X% by return, and/or filters) and store them as a named filter key."""
+    from dtdata import quality as lib
+    from dtdata.pipelines import select as pipeline
+
+    src = None if sources is None else tuple(s.strip() for s in sources.split(",") if s.strip())
+    result = _call(lambda: pipeline.run(pipeline.SelectConfig(
+        store, None if top is None else lib.parse_top(top), by, reward, name, where, src, tuple(mask or ()), task,
+    )))
+    if as_json:
+        _print_json(result.to_dict())
+        return
+    rows = [[t.task, t.candidates, t.episodes, t.steps, ", ".join(f"{k} {v}" for k, v in t.by_source.items()),
+             _num(t.min_return), _num(t.max_return)] for t in result.tasks]
+    out.print(_table(f"selection {result.name}: {result.definition}",
+                     ["task", "candidates", "episodes", "steps", "by source", "min return", "max return"], rows))
 
 
 def main() -> None:

@@ -231,6 +231,61 @@ class Transaction:
     def staged(self, rel: str) -> Path:
         return self.staging / rel
 
+    def current(self, rel: str) -> Path:
+        """Where a file is now: its staged copy once the task is touched, else the store's."""
+        task = rel.split("/", 1)[0]
+        return self.staging / rel if task in self.touched else self.store.path / rel
+
+    def set_step_columns(self, part: str, columns: dict[str, pa.ChunkedArray | pa.Array]) -> None:
+        """Rewrite one steps part with these columns added (or replaced), aligned row for row with the part.
+
+        Works a row group at a time, keeping the row groups as they were (each holds whole episodes).
+        """
+        src = pq.ParquetFile(self.current(part))
+        n = src.metadata.num_rows
+        for name, col in columns.items():
+            if len(col) != n:
+                raise StoreError(f"new column has {len(col)} rows, the part has {n}", file=part, field=name)
+        chunks = {k: (v if isinstance(v, pa.ChunkedArray) else pa.chunked_array([v])) for k, v in columns.items()}
+        keep = [f for f in src.schema_arrow if f.name not in columns]
+        schema = pa.schema(keep + [pa.field(k, v.type) for k, v in chunks.items()])
+        tmp = self.staging / f".{uuid.uuid4().hex[:8]}.partial.parquet"
+        self.touch(part.split("/", 1)[0])
+        lo = 0
+        with pq.ParquetWriter(tmp, schema, compression="zstd") as writer:
+            for i in range(src.num_row_groups):
+                group = src.read_row_group(i, columns=[f.name for f in keep])
+                for name, col in chunks.items():
+                    group = group.append_column(name, col.slice(lo, group.num_rows))
+                writer.write_table(group, row_group_size=max(1, group.num_rows))
+                lo += group.num_rows
+        os.replace(tmp, self.path_for(part))
+
+    def set_episode_columns(self, task: str, table: pa.Table) -> None:
+        """Add or replace episodes columns; `table` has an `episode` column and one row per episode."""
+        rel = f"{task}/{S.EPISODES_FILE}"
+        eps = pq.read_table(self.current(rel))
+        new = [c for c in table.column_names if c != S.EPISODE]
+        base = eps.drop_columns([c for c in new if c in eps.column_names])
+        ids = table.column(S.EPISODE).combine_chunks()
+        if pc.count_distinct(ids).as_py() != len(ids):
+            raise StoreError("episode ids are not unique in the new columns", file=rel, field=S.EPISODE)
+        # aligned by position, not Table.join: Acero's joins refuse list columns such as filter_keys
+        pos = pc.index_in(eps.column(S.EPISODE), value_set=ids)
+        joined = base
+        for c in new:
+            joined = joined.append_column(table.schema.field(c), table.column(c).take(pos))
+        joined = joined.sort_by(S.EPISODE)
+        order = [c for c in eps.column_names if c not in new] + new
+        write_table_atomic(joined.select(order), self.path_for(rel))
+
+    def drop_episode_columns(self, task: str, names: Sequence[str]) -> None:
+        rel = f"{task}/{S.EPISODES_FILE}"
+        eps = pq.read_table(self.current(rel))
+        drop = [c for c in names if c in eps.column_names]
+        if drop:
+            write_table_atomic(eps.drop_columns(drop), self.path_for(rel))
+
     def commit(self) -> Store:
         self.store.path.mkdir(parents=True, exist_ok=True)
         self.staging.mkdir(parents=True, exist_ok=True)

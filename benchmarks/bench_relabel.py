@@ -1,0 +1,116 @@
+"""Relabel throughput against a robomimic-style reference, on the same generated file, in the same run.
+
+The reference does what robomimic's dataset_states_to_obs.py does per demo: a full env.reset(), a reset_to
+with the model XML (reset_from_xml_string + sim.reset) and the first state, then per state set-state +
+forward, full observation extraction, reward and success. dtdata's relabel is measured end to end through
+its pipeline (store reads, model loads, replay, Parquet writes, manifest commit), 1 and 2 workers.
+"""
+
+from __future__ import annotations
+
+import cProfile
+import io
+import json
+import pstats
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def reference_relabel(store_path: Path, task: str = "lift", limit: int | None = None) -> dict[str, Any]:
+    """robomimic-style: per demo reset + reset_to; per state set + forward + full obs + reward + success."""
+    from dtdata.io.store import Store
+    from dtdata.sim import env as E
+
+    store = Store.open(store_path)
+    tm = store.task(task)
+    eps = store.episodes(task).sort("episode")
+    if limit:
+        eps = eps.head(limit)
+    ids = eps["episode"].to_list()
+    steps = store.read_steps(task, ["state", "action"], episodes=ids)
+    env_args = json.loads(json.dumps(next(iter(tm["sources"].values()))["env_args"]))
+    env_args["env_kwargs"]["reward_shaping"] = True
+    env = E.make_env(env_args)
+    t0 = time.perf_counter()
+    ep_col = steps["episode"].to_numpy()
+    states_all = np.stack(steps["state"].to_numpy(zero_copy_only=False))
+    n_states = 0
+    for row in eps.iter_rows(named=True):
+        states = states_all[ep_col == row["episode"]]
+        env.reset()
+        env.reset_from_xml_string(env.edit_model_xml(store.model_xml(task, row["model_sha256"])))
+        env.sim.reset()
+        env.sim.set_state_from_flattened(states[0])
+        env.sim.forward()
+        for s in states[1:]:
+            env.sim.set_state_from_flattened(s)
+            env.sim.forward()
+            env._get_observations(force_update=True)
+            env.reward(None)
+            env._check_success()
+            n_states += 1
+    seconds = time.perf_counter() - t0
+    return {"episodes": len(ids), "states": int(len(states_all)), "seconds": seconds,
+            "states_per_s": len(states_all) / seconds}
+
+
+def dtdata_relabel(store_path: Path, workdir: Path, workers: int, profile: bool = False) -> dict[str, Any]:
+    from dtdata.pipelines.relabel import RelabelConfig, run
+
+    dst = workdir / f"store-w{workers}"
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(store_path, dst)
+    prof = cProfile.Profile() if profile else None
+    t0 = time.perf_counter()
+    if prof:
+        prof.enable()
+    result = run(RelabelConfig(dst, workers=workers))
+    if prof:
+        prof.disable()
+    seconds = time.perf_counter() - t0
+    t = result.tasks[0]
+    out = {"episodes": t.episodes, "states": t.states, "seconds": seconds, "states_per_s": t.states / seconds}
+    if prof:
+        s = io.StringIO()
+        pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(12)
+        out["profile"] = s.getvalue()
+    return out
+
+
+def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0) -> dict[str, Any]:
+    """Generate an MG file, convert it, then time the reference and dtdata (1 and 2 workers) on it."""
+    from dtdata.pipelines.convert import ConvertConfig
+    from dtdata.pipelines.convert import run as convert
+    from dtdata.pipelines.generate import GenerateConfig
+    from dtdata.pipelines.generate import run as generate
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    data = workdir / "data"
+    files = generate(GenerateConfig(out_dir=data, task="lift", ph=0, mh=0, mg=mg, seed=seed)).files
+    store = workdir / "store"
+    shutil.rmtree(store, ignore_errors=True)
+    convert(ConvertConfig((files["mg"],), store))
+    ref = reference_relabel(store)
+    one = dtdata_relabel(store, workdir, workers=1, profile=True)
+    two = dtdata_relabel(store, workdir, workers=2)
+    return {
+        "file": files["mg"].name,
+        "reference": ref,
+        "dtdata_1": {k: v for k, v in one.items() if k != "profile"},
+        "dtdata_2": two,
+        "speedup_vs_reference": one["states_per_s"] / ref["states_per_s"],
+        "scaling_2_vs_1": two["states_per_s"] / one["states_per_s"],
+        "profile": one["profile"],
+    }
+
+
+if __name__ == "__main__":
+    import sys
+
+    res = bench_relabel(Path(sys.argv[1] if len(sys.argv) > 1 else "bench-out/relabel"))
+    print(json.dumps({k: v for k, v in res.items() if k != "profile"}, indent=1))
+    print(res["profile"])

@@ -1,0 +1,53 @@
+"""The local engine: a process pool over episodes, results in input order, a bounded number in flight."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def _init_worker() -> None:
+    # One env per worker and one core each: BLAS/OpenMP threads would only fight over the cores.
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["MKL_NUM_THREADS"] = "1"
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
+
+def map_ordered(
+    fn: Callable[..., R],
+    items: Iterable[T],
+    *,
+    workers: int = 1,
+    args: tuple[Any, ...] = (),
+    window: int | None = None,
+) -> Iterator[R]:
+    """fn(*args, item) for each item, yielded in input order.
+
+    workers == 1 runs in this process (no start-up cost, same results). Otherwise a spawned pool, with at
+    most `window` items in flight so that a large store is never all pickled at once.
+    """
+    if workers <= 1:
+        for item in items:
+            yield fn(*args, item)
+        return
+    window = window or 4 * workers
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+        pending: deque[Future[R]] = deque()
+        try:
+            for item in items:
+                pending.append(pool.submit(fn, *args, item))
+                if len(pending) >= window:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for f in pending:
+                f.cancel()

@@ -1,0 +1,254 @@
+"""`dtdata relabel`: recompute rewards by replaying recorded states, check the replay against the recording.
+
+Writes `reward.<name>` and `success` steps columns and `fidelity.*` episodes columns, and records each reward's
+definition in the manifest, in one transaction. A reward already recorded with the same definition is not
+recomputed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dtdata import rewards as R
+from dtdata import schemas as S
+from dtdata.engines import ENGINES
+from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError
+from dtdata.io.store import Store, Transaction
+from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
+
+log = logging.getLogger(__name__)
+
+DIVERGED_TOL = 1e-3  # an episode whose recomputed obs differ from the recorded ones by more is flagged
+FIDELITY_PREFIX = "fidelity."
+
+
+@dataclass(frozen=True)
+class RelabelConfig:
+    store: Path
+    rewards: tuple[str, ...] = tuple(R.REWARDS)
+    params: R.RewardParams = field(default_factory=R.RewardParams)
+    workers: int = 1
+    engine: str = "local"
+    address: str | None = None
+    strict: float | None = None  # fail when any episode's obs deviate by more than this
+    fidelity: bool = True
+    tasks: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.rewards:
+            raise ConfigError("no reward to compute")
+        for name in self.rewards:
+            R.get(name)
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.strict is not None and self.strict < 0:
+            raise ConfigError(f"--strict must be >= 0, got {self.strict}")
+
+
+@dataclass(frozen=True)
+class TaskSummary:
+    task: str
+    rewards: list[str]
+    up_to_date: bool
+    episodes: int = 0
+    states: int = 0
+    seconds: float = 0.0
+    diverged: int = 0
+    max_obs_err: dict[str, float] = field(default_factory=dict)
+    reward_mismatch_episodes: int = 0
+    done_mismatch_episodes: int = 0
+
+    @property
+    def states_per_s(self) -> float:
+        return self.states / self.seconds if self.seconds else 0.0
+
+
+@dataclass(frozen=True)
+class RelabelResult:
+    store: Path
+    tasks: list[TaskSummary]
+
+
+def parse_rewards(spec: str) -> tuple[str, ...]:
+    """`all`, one name, or a comma-separated list."""
+    if spec == "all":
+        return tuple(R.REWARDS)
+    names = tuple(s.strip() for s in spec.split(",") if s.strip())
+    for n in names:
+        R.get(n)
+    return names
+
+
+Progress = Callable[[str, int, int], None]
+
+
+def run(config: RelabelConfig, progress: Progress | None = None) -> RelabelResult:
+    store = Store.open(config.store)
+    tasks = list(config.tasks) if config.tasks else store.tasks
+    summaries = []
+    with store.transaction() as txn:
+        for task in tasks:
+            summaries.append(_relabel_task(store, txn, task, config, progress))
+        if any(not s.up_to_date for s in summaries):
+            txn.commit()
+    return RelabelResult(store.path, summaries)
+
+
+def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConfig,
+                  progress: Progress | None) -> TaskSummary:
+    tm = store.task(task)
+    defs = {}
+    for name in config.rewards:
+        src_kwargs = next(iter(tm["sources"].values()))["env_args"].get("env_kwargs", {})
+        defs[name] = R.definition(name, config.params, src_kwargs)
+    have_cols = set(store.steps_schema(task).names)
+    if all(tm["rewards"].get(n) == d and S.reward_column(n) in have_cols for n, d in defs.items()):
+        return TaskSummary(task, list(defs), up_to_date=True)
+    _check_inputs(store, task)
+    t0 = time.perf_counter()
+    signals = R.signals_needed(list(defs), config.params)
+    eps = store.episodes(task, ["episode", "source", "source_file", "demo", "length"])
+    names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
+    total, done = eps.height, 0
+    fidelity_rows: list[dict[str, Any]] = []
+    for entry in store.files(task):
+        env_args = tm["sources"][entry["source"]]["env_args"]
+        columns: dict[str, list[np.ndarray]] = {S.reward_column(n): [] for n in defs}
+        columns[S.SUCCESS] = []
+        inputs = _episode_inputs(store, task, entry)
+        for res in _replay_all(inputs, env_args, task, signals, config, names, entry["name"]):
+            for n in defs:
+                columns[S.reward_column(n)].append(R.get(n).compute(res.signals, config.params))
+            columns[S.SUCCESS].append(res.signals["success"])
+            fidelity_rows.append({"episode": res.episode, **res.fidelity})
+            done += 1
+            if progress:
+                progress(f"relabel {task}", done, total)
+        txn.set_step_columns(entry["part"], {k: pa.array(np.concatenate(v)) for k, v in columns.items()})
+    summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names)
+    txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
+    txn.drop_episode_columns(task, [c for c in store.episodes(task).columns if c.startswith(("return.", "percentile."))])
+    tm_new = txn.manifest["tasks"][task]
+    tm_new["rewards"].update(defs)
+    tm_new["replay"] = _provenance(signals)
+    return summary
+
+
+def _check_inputs(store: Store, task: str) -> None:
+    specs = store.column_specs(task)
+    for entry in store.files(task):
+        for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
+            if col not in specs or col not in pq.read_schema(store.path / entry["part"]).names:
+                raise InputError("missing dataset: relabelling replays recorded states", file=entry["name"], field=ds)
+    eps = store.episodes(task, ["demo", "source_file", "model_sha256"])
+    missing = eps.filter(eps["model_sha256"].is_null())
+    if missing.height:
+        row = missing.row(0, named=True)
+        raise InputError("missing attribute: relabelling needs the recorded model", file=row["source_file"],
+                         episode=row["demo"], field="model_file")
+
+
+def _episode_inputs(store: Store, task: str, entry: dict[str, Any]) -> Iterator[EpisodeInput]:
+    """Episodes of one part in order, read a row group at a time with only the columns replay needs."""
+    have = set(pq.read_schema(store.path / entry["part"]).names)
+    obs_cols = {k: f"obs.{k}" for k in FIDELITY_KEYS if f"obs.{k}" in have}
+    cols = [S.EPISODE, S.STATE, S.ACTION, *obs_cols.values()] + [c for c in (S.REWARD, S.DONE) if c in have]
+    specs = store.column_specs(task)
+    shas = dict(store.episodes(task, ["episode", "model_sha256"]).iter_rows())
+    for group in store.iter_part_row_groups(entry["part"], cols):
+        ids = group[S.EPISODE].to_numpy()
+        models = _models(store, task, {shas[int(i)] for i in np.unique(ids)})
+        arrays = {c: _to_numpy(group[c], specs[c].shape) for c in cols[1:]}
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(ids)], strict=True):
+            ep = int(ids[lo])
+            yield EpisodeInput(
+                episode=ep,
+                model_xml=models[shas[ep]],
+                states=arrays[S.STATE][lo:hi].astype(np.float64, copy=False),
+                actions=arrays[S.ACTION][lo:hi],
+                recorded_obs={k: arrays[c][lo:hi] for k, c in obs_cols.items()},
+                recorded_reward=arrays[S.REWARD][lo:hi] if S.REWARD in arrays else None,
+                recorded_done=arrays[S.DONE][lo:hi] if S.DONE in arrays else None,
+            )
+
+
+def _models(store: Store, task: str, shas: set[str]) -> dict[str, str]:
+    t = pq.read_table(store.path / task / S.MODELS_FILE, filters=[("model_sha256", "in", sorted(shas))])
+    return dict(zip(t["model_sha256"].to_pylist(), t["model_xml"].to_pylist(), strict=True))
+
+
+def _to_numpy(col: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
+    arr = col.combine_chunks()
+    if not shape:
+        return arr.to_numpy(zero_copy_only=False)
+    return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), *shape)
+
+
+def _replay_all(inputs: Iterator[EpisodeInput], env_args: dict[str, Any], task: str, signals: frozenset[str],
+                config: RelabelConfig, names: dict[int, tuple[str, str]], file_name: str) -> Iterator[EpisodeSignals]:
+    from dtdata.engines import get_engine
+    from dtdata.sim.replay import replay_in_worker
+
+    key = f"{task}:{hash(repr(sorted(env_args.items(), key=str)))}:{sorted(signals)}:{config.fidelity}"
+    engine = get_engine(config.engine, workers=config.workers, address=config.address)
+    try:
+        yield from engine.map(replay_in_worker, inputs, args=(key, env_args, task, signals, config.fidelity))
+    except DtdataError as exc:
+        file, demo = names.get(exc.episode, (file_name, exc.episode)) if isinstance(exc.episode, int) else (file_name, None)
+        raise SimulationError(exc.message, file=file, episode=demo, field=exc.field) from exc
+
+
+def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:
+    keys = sorted({k for r in rows for k in r if k != "episode"})
+    cols: dict[str, Any] = {"episode": pa.array([r["episode"] for r in rows], pa.int64())}
+    for k in keys:
+        cols[FIDELITY_PREFIX + k] = pa.array([r.get(k) for r in rows])
+    errs = [max((v for k, v in r.items() if k.startswith("obs_err.")), default=0.0) for r in rows]
+    cols[FIDELITY_PREFIX + "diverged"] = pa.array([e > DIVERGED_TOL for e in errs])
+    return pa.table(cols)
+
+
+def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, seconds: float,
+               config: RelabelConfig, names: dict[int, tuple[str, str]]) -> TaskSummary:
+    obs_keys = sorted({k for r in rows for k in r if k.startswith("obs_err.")})
+    max_err = {k.removeprefix("obs_err."): max(r.get(k, 0.0) for r in rows) for k in obs_keys}
+    worst = {r["episode"]: max((v for k, v in r.items() if k.startswith("obs_err.")), default=0.0) for r in rows}
+    if config.strict is not None:
+        over = [(e, v) for e, v in worst.items() if v > config.strict]
+        if over:
+            ep, v = max(over, key=lambda x: x[1])
+            row = next(r for r in rows if r["episode"] == ep)
+            key = max((k for k in row if k.startswith("obs_err.")), key=lambda k: row[k])
+            file, demo = names[ep]
+            raise SimulationError(
+                f"replay deviates from the recording by {v:.3g} > --strict {config.strict:g} "
+                f"({len(over)} episodes over)", file=file, episode=demo, field="obs/" + key.removeprefix("obs_err.")
+            )
+    return TaskSummary(
+        task=task, rewards=rewards, up_to_date=False, episodes=len(rows), states=int(eps["length"].sum()),
+        seconds=seconds, diverged=sum(v > DIVERGED_TOL for v in worst.values()), max_obs_err=max_err,
+        reward_mismatch_episodes=sum(1 for r in rows if r.get("reward_mismatch", 0) > 0),
+        done_mismatch_episodes=sum(1 for r in rows if r.get("done_mismatch", 0) > 0),
+    )
+
+
+def _provenance(signals: frozenset[str]) -> dict[str, Any]:
+    import mujoco
+    import robosuite
+
+    import dtdata
+
+    return {"dtdata": dtdata.__version__, "robosuite": robosuite.__version__, "mujoco": mujoco.__version__,
+            "signals": sorted(signals), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
