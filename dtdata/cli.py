@@ -342,6 +342,155 @@ def select_episodes(
                      ["task", "candidates", "episodes", "steps", "by source", "min return", "max return"], rows))
 
 
+# --- train / evaluate / compare -----------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _run_progress(enabled: bool = True) -> Iterator[Callable[..., None]]:
+    """Like `_progress`, with a note after each bar (the training loss); the callback is (desc, done, total[, note])."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    if not enabled or not err.is_terminal:
+        yield lambda desc, done, total, note="": None
+        return
+    bars: dict[str, Any] = {}
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=False,
+    ) as prog:
+
+        def update(desc: str, done: int, total: int, note: str = "") -> None:
+            if desc not in bars:
+                bars[desc] = prog.add_task(desc, total=total, note=note)
+            prog.update(bars[desc], completed=done, total=total, note=note)
+
+        yield update
+
+
+def _results_table(title: str, rows: list[Any]) -> Table:
+    cols = ["run", "model", "K", "head", "data", "episodes", "steps trained", "success", "95% CI", "return",
+            "target"]
+    body = []
+    for r in rows:
+        ci = "-" if r.success_ci95 is None else f"{100 * r.success_ci95[0]:.0f}–{100 * r.success_ci95[1]:.0f}%"
+        ret = "-" if r.return_mean is None else f"{r.return_mean:.1f} ± {r.return_std:.1f}"
+        success = "-" if r.success_rate is None else f"{_pct(r.success_rate)} ({r.successes}/{r.eval_episodes})"
+        target = "-" if r.target_return is None else f"{r.target_return:.1f}"
+        body.append([r.run, r.model, r.context, r.head, r.data, r.episodes, r.train_steps, success, ci, ret, target])
+    return _table(title, cols, body)
+
+
+def _split_list(text: str | None) -> tuple[str, ...] | None:
+    return None if text is None else tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+@app.command()
+def train(
+    inputs: Annotated[list[Path], typer.Argument(help="A store folder, or robomimic HDF5 files (one-shot pipeline).")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Run folder: run.json, checkpoint.pt, metrics, eval.")],
+    model: Annotated[str, typer.Option(help="dt, bc (naive BC: state only, K=1) or bc-action.")] = "dt",
+    context: Annotated[int | None, typer.Option(help="Steps per window K (DT default 20; BC uses 1).")] = None,
+    head: Annotated[str, typer.Option(help="gmm, gaussian or deterministic.")] = "gmm",
+    tokens: Annotated[str, typer.Option(help="stacked (one token per step) or interleaved (R, s, a tokens).")] = "stacked",
+    size: Annotated[str, typer.Option(help="small or large.")] = "small",
+    reward: Annotated[str, typer.Option(help="The relabelled reward the returns-to-go sum: dense, sparse, semi-sparse.")] = "semi-sparse",
+    select: Annotated[str | None, typer.Option(help="Train on a selection or filter key (%BC: a `dtdata select` name).")] = None,
+    top: Annotated[str | None, typer.Option(help="Select the top X% by return first (e.g. 10%) and train on it.")] = None,
+    by: Annotated[str, typer.Option(help="--top counts trajectories or steps.")] = "trajectories",
+    sources: Annotated[str | None, typer.Option(help="Comma-separated sources to train on (ph,mh,mg).")] = None,
+    task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
+    store: Annotated[Path | None, typer.Option(help="Store for HDF5 inputs (default RUN_DIR/store); reused if there.")] = None,
+    obs_keys: Annotated[str | None, typer.Option(help="Comma-separated obs keys forming the state (default robomimic low-dim).")] = None,
+    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 2000,
+    batch_size: Annotated[int, typer.Option(help="Windows per batch.")] = 64,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (after a linear warm-up).")] = 1e-4,
+    seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:1, ...")] = "auto",
+    eval_episodes: Annotated[int, typer.Option(help="Evaluation episodes after training (0: none).")] = 50,
+    horizon: Annotated[int | None, typer.Option(help="Evaluation horizon (default: the sources', PH 400, MH 500, MG 400).")] = None,
+    workers: Annotated[int, typer.Option(help="Worker processes for relabelling and evaluation.")] = 1,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train DT or a BC baseline; given HDF5 files, convert, relabel, rank, train and evaluate in one go."""
+    from dtdata.pipelines import compare as compare_pipeline
+    from dtdata.pipelines import train as pipeline
+    from dtdata.quality import parse_top
+
+    def go():
+        from dtdata.pipelines._data import DEFAULT_OBS_KEYS
+
+        config = pipeline.TrainPipelineConfig(
+            inputs=tuple(inputs), out=out_dir, model=model, context=context, head=head, tokens=tokens, size=size,
+            reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by,
+            sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
+            steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, eval_episodes=eval_episodes,
+            eval_horizon=horizon, workers=workers,
+        )
+        with _run_progress(not as_json) as progress:
+            return pipeline.run(config, progress)
+
+    result = _call(go)
+    if as_json:
+        _print_json(result.to_dict())
+        return
+    out.print(_table(f"stages of {result.run_dir}", ["stage", "status", "seconds", "detail"],
+                     [[s.stage, s.status, f"{s.seconds:.1f}", s.detail] for s in result.stages]))
+    out.print(_results_table("result", [_call(lambda: compare_pipeline.run_row(result.run_dir))]))
+
+
+@app.command()
+def evaluate(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder made by `dtdata train`.")],
+    episodes: Annotated[int, typer.Option(help="Seeded episodes (seeds SEED..SEED+N-1).")] = 50,
+    target_return: Annotated[str, typer.Option(help="p95 (of the training returns), p50, p90, max, mean, or a number.")] = "p95",
+    workers: Annotated[int, typer.Option(help="Worker processes; each steps its envs together.")] = 1,
+    horizon: Annotated[int | None, typer.Option(help="Steps per episode (default: the training sources', PH 400, MH 500, MG 400).")] = None,
+    seed: Annotated[int, typer.Option(help="First env seed.")] = 0,
+    record: Annotated[bool, typer.Option(help="Record the rollouts as a store in RUN_DIR/rollouts.")] = True,
+    as_json: JsonOpt = False,
+) -> None:
+    """Play the run's policy in robosuite: success rate with a 95% Wilson interval, returns, recorded rollouts."""
+    from dtdata.pipelines import compare as compare_pipeline
+    from dtdata.pipelines import evaluate as pipeline
+
+    def go():
+        config = pipeline.EvaluateConfig(run_dir, episodes=episodes, target_return=target_return, workers=workers,
+                                         horizon=horizon, seed=seed, record=record)
+        with _run_progress(not as_json) as progress:
+            return pipeline.run(config, progress)
+
+    result = _call(go)
+    if as_json:
+        _print_json(result.to_dict())
+        return
+    out.print(_results_table(f"evaluated {run_dir} (horizon {result.horizon}, {result.seconds:.0f} s)",
+                             [_call(lambda: compare_pipeline.run_row(run_dir))]))
+    if result.rollouts is not None:
+        out.print(f"rollouts: {result.rollouts}")
+
+
+@app.command()
+def compare(
+    runs: Annotated[list[Path], typer.Argument(help="Run folders made by `dtdata train`.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """The results of several runs side by side: data, model, success rate with interval, return."""
+    from dtdata.pipelines import compare as pipeline
+
+    result = _call(lambda: pipeline.run(pipeline.CompareConfig(tuple(runs))))
+    if as_json:
+        _print_json(result.to_dict())
+        return
+    out.print(_results_table("runs", result.rows))
+
+
 def main() -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     app()

@@ -1,0 +1,193 @@
+"""The Python API for one's own trainers: open a store, pick episodes, read just the steps columns needed.
+
+    ds = open_store("store")
+    sel = ds.select(where='source == "mh" and success', mask="better")
+    arrays = sel.steps(["obs.object", "action", "reward.semi_sparse"])   # {"action": (N, 7), ...}
+    for i, ep in enumerate(sel.episode_ids):                             # rows offsets[i]:offsets[i + 1]
+        ...
+
+Opening reads the manifest only; `episodes` reads one task's episodes table; `Selection.steps` reads only the
+named columns of only the selected episodes (the episode filter is pushed into pyarrow's dataset scan).
+Nothing here writes to the store: `dtdata quality` and `dtdata select` do.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from dtdata import quality as Q
+from dtdata import schemas as S
+from dtdata.errors import ConfigError, StoreError
+from dtdata.io.store import Store
+
+
+def open_store(path: str | Path) -> Dataset:
+    """A store's episodes and steps, read lazily. Raises StoreError if `path` is not a dtdata store."""
+    return Dataset(Store.open(path))
+
+
+class Dataset:
+    """One store: its tasks, their episodes tables, and selections of episodes whose steps can be read.
+
+    The manifest is re-read when it changed on disk (a `dtdata select` or `quality` run meanwhile), so the
+    tasks, columns and selections seen always match the episodes tables read.
+    """
+
+    def __init__(self, store: Store) -> None:
+        self._store = store
+        self._stamp = _manifest_stamp(store.path)
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r}, tasks={self.tasks})"
+
+    @property
+    def store(self) -> Store:
+        stamp = _manifest_stamp(self._store.path)
+        if stamp != self._stamp:
+            self._store, self._stamp = Store.open(self._store.path), stamp
+        return self._store
+
+    @property
+    def path(self) -> Path:
+        return self._store.path
+
+    @property
+    def tasks(self) -> list[str]:
+        return self.store.tasks
+
+    def selections(self, task: str | None = None) -> dict[str, dict]:
+        """Named selections (from `dtdata select`) of a task, as the manifest describes them."""
+        return dict(self.store.task(self._task(task)).get("selections", {}))
+
+    def columns(self, task: str | None = None) -> list[str]:
+        """The steps columns of a task (what `Selection.steps` can read)."""
+        return self.store.steps_schema(self._task(task)).names
+
+    def episodes(self, task: str | None = None, columns: Sequence[str] | None = None) -> pl.DataFrame:
+        """The episodes table of a task (one row per episode); with `task=None`, every task's, stacked."""
+        tasks = [task] if task is not None else self.tasks
+        frames = [self.store.episodes(t, columns) for t in tasks]
+        if not frames:
+            raise StoreError("holds no tasks", file=self.path)
+        return frames[0] if len(frames) == 1 else pl.concat(frames, how="diagonal_relaxed")
+
+    def select(
+        self,
+        where: str | pl.Expr | None = None,
+        *,
+        mask: str | Sequence[str] | None = None,
+        sources: str | Sequence[str] | None = None,
+        task: str | None = None,
+        top: str | float | None = None,
+        by: str = "trajectories",
+        reward: str = "semi-sparse",
+    ) -> Selection:
+        """Episodes of one task passing every filter, then (with `top`) the best share of them by return.
+
+        where: an expression over episode columns (a string in `dtdata select --where`'s language, or a polars
+        expression); mask: filter keys the episodes must all carry (robomimic masks or selection names);
+        sources: "ph,mh" or ["ph", "mh"]; top: "10%", 0.1 or 10, taken among the filtered episodes, needing
+        `return.<reward>` from `dtdata quality`; by: "trajectories" or "steps" (DESIGN.md's two %BC rules).
+        """
+        task = self._task(task)
+        masks = (mask,) if isinstance(mask, str) else tuple(mask or ())
+        if isinstance(sources, str):
+            sources = [s for s in sources.split(",") if s]
+        episodes = Q.filter_episodes(self.store.episodes(task), where, masks, sources)
+        if top is not None:
+            if by not in Q.TOP_BY:
+                raise ConfigError(f"by must be one of {', '.join(Q.TOP_BY)}, got {by!r}")
+            column = S.return_column(reward)
+            if column not in episodes.columns:
+                raise StoreError(f"has no {column}; run `dtdata quality {self.path} --reward {reward}` first",
+                                 file=self.path / task / S.EPISODES_FILE, field=column)
+            episodes = Q.TOP_BY[by](episodes, column, Q.parse_top(top)) if episodes.height else episodes
+        return Selection(self.store, task, episodes.sort(S.EPISODE))
+
+    def _task(self, task: str | None) -> str:
+        if task is None:
+            return self.store.only_task()
+        self.store.task(task)  # raises naming the tasks there are
+        return task
+
+
+class Selection:
+    """Some episodes of one task, in episode-id order; `steps` reads their rows in the same order."""
+
+    def __init__(self, store: Store, task: str, episodes: pl.DataFrame) -> None:
+        self.store = store
+        self.task = task
+        self.episodes = episodes  # the episodes table's rows, sorted by episode id
+
+    def __len__(self) -> int:
+        return self.episodes.height
+
+    def __repr__(self) -> str:
+        return f"Selection(task={self.task!r}, episodes={len(self)}, steps={self.num_steps})"
+
+    @property
+    def episode_ids(self) -> np.ndarray:
+        """(E,) int64, ascending."""
+        return self.episodes[S.EPISODE].to_numpy().astype(np.int64)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """(E,) int64 steps per episode."""
+        return self.episodes[Q.LENGTH].to_numpy().astype(np.int64)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """(E + 1,) int64: episode i's rows in `steps()` are offsets[i]:offsets[i + 1]."""
+        return np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.lengths.sum())
+
+    def steps(self, columns: Sequence[str]) -> dict[str, np.ndarray]:
+        """The named steps columns of the selected episodes, concatenated in episode order, as numpy arrays.
+
+        Scalars come out as (N,), fixed-size lists as (N, *shape) with the recorded per-step shape, i.e. (N, W)
+        for vectors. Only these columns (plus `episode` and `step` to order the rows) and these episodes are read.
+        """
+        columns = list(columns)
+        table = self.store.read_steps(self.task, columns, episodes=self.episode_ids)
+        if table.num_rows != self.num_steps:
+            raise StoreError(f"holds {table.num_rows} steps for the selection, its episodes' lengths say "
+                             f"{self.num_steps}", file=self.store.path / self.task, field=Q.LENGTH)
+        table = _in_episode_order(table)
+        specs = self.store.column_specs(self.task)
+        return {c: _to_numpy(table.column(c), specs[c].shape if c in specs else ()) for c in columns}
+
+
+def _manifest_stamp(path: Path) -> tuple[int, int] | None:
+    try:
+        st = (path / S.MANIFEST).stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
+def _in_episode_order(table: pa.Table) -> pa.Table:
+    """Rows by (episode, step); the scan returns parts in manifest order, usually sorted already."""
+    ep = table.column(S.EPISODE).to_numpy()
+    st = table.column(S.STEP).to_numpy()
+    if len(ep) < 2:
+        return table
+    d_ep, d_st = np.diff(ep), np.diff(st)
+    if np.all((d_ep > 0) | ((d_ep == 0) & (d_st > 0))):
+        return table
+    return table.sort_by([(S.EPISODE, "ascending"), (S.STEP, "ascending")])
+
+
+def _to_numpy(column: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
+    arr = column.combine_chunks()
+    if pa.types.is_fixed_size_list(arr.type):
+        flat = arr.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(len(arr), *(shape or (arr.type.list_size,)))
+    return arr.to_numpy(zero_copy_only=False)
