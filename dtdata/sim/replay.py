@@ -5,16 +5,14 @@ s_{t+1} = states[t+1], and the unstored s_N comes from one env.step of actions[N
 signal is evaluated on a forwarded state (set_state + mj_forward), not taken from env.step, whose reward is
 one physics substep stale.
 
-Lean by design: one model load per episode, and when the next episode's model has the same structure as the
-loaded one (robomimic Lift demos differ only in cube size) the compiled model is swapped into the existing
-simulator instead of rebuilding the robosuite env; observations are computed only for fidelity checks.
+Lean by design: the robosuite env is built once; a later episode whose model differs from the loaded one only
+in numbers (robomimic Lift demos differ in cube size) gets it by patching the live model (sim/models.py)
+instead of a full compile and env reset; only the observations that fidelity compares are computed.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +20,7 @@ import numpy as np
 
 from dtdata.errors import DtdataError, SimulationError
 from dtdata.sim import env as E
+from dtdata.sim.models import ModelPatcher
 
 log = logging.getLogger(__name__)
 
@@ -60,46 +59,23 @@ class Replayer:
         self.signals = signals
         self.fidelity = fidelity
         self.reward_scale = env_args.get("env_kwargs", {}).get("reward_scale", 1.0)
-        self._compiled: OrderedDict[str, Any] = OrderedDict()
-        self._loaded_signature: bytes | None = None
+        self._patcher: ModelPatcher | None = None
         self.fast_loads = 0
         self.full_loads = 0
 
     # --- model loading --------------------------------------------------------------------------------
 
     def load_model(self, xml: str) -> None:
-        """Put a recorded model into the env: a swap of compiled models when the structure is the same."""
-        import copy
-
+        """Put a recorded model into the env: patched in place when only numbers differ, else loaded in full."""
         import mujoco
 
-        if self._loaded_signature is None:
-            self._full_load(xml)
-            return
-        processed = E.edit_model_xml(self.env, xml)
-        for processor in self.env._xml_processors:  # what robosuite applies before it compiles
-            processed = processor(processed)
-        key = hashlib.sha256(processed.encode()).hexdigest()
-        model = self._compiled.get(key)
-        if model is None:
-            try:
-                model = mujoco.MjModel.from_xml_string(processed)
-            except ValueError as exc:
-                raise SimulationError(f"MuJoCo cannot compile model_file ({exc})", field="model_file") from exc
-            self._compiled[key] = model
-            while len(self._compiled) > 4:
-                self._compiled.popitem(last=False)
-        if _structure(model) == self._loaded_signature:
-            # Same bodies, joints, geoms and sites under the same names: every id robosuite cached is still
-            # valid, so a fresh MjSim around the new model is all that changes (everyone holds `env.sim`).
-            self.env.sim.__init__(copy.copy(model))
+        # The patch compiles no mesh, so it needs no asset paths: the recorded XML is compared as it is.
+        if self._patcher is not None and self._patcher.patch(xml):
+            mujoco.mj_resetData(self._patcher.model, self.env.sim.data._data)
             self.fast_loads += 1
-        else:
-            self._full_load(xml)
-
-    def _full_load(self, xml: str) -> None:
+            return
         E.restore_model(self.env, xml)
-        self._loaded_signature = _structure(self.env.sim.model._model)
+        self._patcher = ModelPatcher(xml, self.env.sim.model._model)
         self.full_loads += 1
 
     # --- per episode ----------------------------------------------------------------------------------
@@ -144,7 +120,7 @@ class Replayer:
                 self.env.reward_shaping = shaping
 
     def _compare_obs(self, ep: EpisodeInput, k: int, err: dict[str, float]) -> None:
-        now = E.observe(self.env)
+        now = observe_fidelity(self.env)
         for key, rec in ep.recorded_obs.items():
             a, b = np.asarray(now[key], np.float64), np.asarray(rec[k], np.float64)
             d = np.abs(a - b)
@@ -191,11 +167,23 @@ def prepare_final_step(env: Any, actions_before: np.ndarray) -> None:
         offset += robot.action_dim
 
 
-def _structure(model: Any) -> bytes:
-    """What must be equal for robosuite's cached ids to stay valid: sizes and every name."""
-    sizes = (model.nq, model.nv, model.nu, model.nbody, model.njnt, model.ngeom, model.nsite, model.nmesh,
-             model.nmat, model.ncam, model.nsensor, model.neq, model.ntendon)
-    return repr(sizes).encode() + bytes(model.names)
+def observe_fidelity(env: Any) -> dict[str, np.ndarray]:
+    """Only the observations fidelity compares (end-effector and object), for the current forwarded state.
+
+    Object sensors read the end-effector pose and the object's own pose from the observation cache, so eef
+    sensors update first and object sensors in their registration order (pose before relative pose): one
+    pass leaves every value describing this state.
+    """
+    obs = env._observables
+    pf = env.robots[0].robot_model.naming_prefix
+    eef = [n for n in obs if n.startswith(pf) and "eef" in n]
+    objects = [n for n, o in obs.items() if o.modality == "object" and o.is_enabled() and o.is_active()]
+    for name in eef + objects:
+        obs[name].update(timestep=env.model_timestep, obs_cache=env._obs_cache, force=True)
+    out = {"robot0_eef_pos": np.array(obs[f"{pf}eef_pos"].obs)}
+    if objects:
+        out["object"] = np.concatenate([np.atleast_1d(np.array(obs[n].obs)) for n in objects])
+    return out
 
 
 # --- process-pool entry points (one Replayer per worker process, built on first use) ---
