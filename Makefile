@@ -26,6 +26,7 @@ demo: install
 	DEMO=$(DEMO) bash scripts/demo.sh
 
 bench: install
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,bench]'
 	$(BIN)/python -m benchmarks.run
 
 clean:

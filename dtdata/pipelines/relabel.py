@@ -138,8 +138,12 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
         txn.set_step_columns(entry["part"], {k: pa.array(np.concatenate(v)) for k, v in columns.items()})
     summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names)
     txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
-    txn.drop_episode_columns(task, [c for c in store.episodes(task).columns if c.startswith(("return.", "percentile."))])
+    # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
+    stale = [c for c in store.episodes(task).columns
+             if c.startswith(("return.", "percentile.")) or c in ("success", "success_step")]
+    txn.drop_episode_columns(task, stale)
     tm_new = txn.manifest["tasks"][task]
+    tm_new.pop("quality", None)
     tm_new["rewards"].update(defs)
     tm_new["replay"] = _provenance(signals)
     return summary

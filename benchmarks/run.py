@@ -1,0 +1,107 @@
+"""`make bench`: every benchmark in one run, written to BENCHMARKS.md as ratios against references.
+
+Each benchmark times dtdata and its reference in the same process, on the same data, alternating where it can:
+the machines are shared and timings move ±30% from run to run, so only the ratios are meant to be compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:,.3g}" if abs(v) < 100 else f"{v:,.0f}"
+    return str(v)
+
+
+def _table(rows: dict[str, Any]) -> str:
+    lines = ["| metric | value |", "|---|---|"]
+    lines += [f"| {k} | {_fmt(v)} |" for k, v in rows.items() if not isinstance(v, dict | list)]
+    return "\n".join(lines)
+
+
+def _relabel_section(r: dict[str, Any]) -> str:
+    ref, one, two = r["reference"], r["dtdata_1"], r["dtdata_2"]
+    return "\n".join([
+        "## Relabel (replay of recorded states)",
+        "",
+        f"Generated Lift MG file ({one['episodes']} episodes, {one['states']} states). The reference does what",
+        "robomimic's dataset_states_to_obs.py does: per demo a full env.reset() and an XML reset_to, per state",
+        "set-state + forward + full observation extraction + reward + success (its loop only: no store reads,",
+        "no env construction). dtdata is timed end to end through `dtdata relabel` (store reads, env build,",
+        "model loads, replay with fidelity checks, Parquet writes, commit), all three rewards.",
+        "",
+        "| run | seconds | states/s | ratio |",
+        "|---|---|---|---|",
+        f"| reference, 1 process | {ref['seconds']:.2f} | {ref['states_per_s']:,.0f} | 1.0 |",
+        f"| dtdata, 1 worker | {one['seconds']:.2f} | {one['states_per_s']:,.0f} | "
+        f"{r['speedup_vs_reference']:.1f}x the reference |",
+        f"| dtdata, 2 workers | {two['seconds']:.2f} | {two['states_per_s']:,.0f} | "
+        f"{r['scaling_2_vs_1']:.2f}x 1 worker |",
+        "",
+        "Where dtdata's single-worker time goes (cProfile, top functions by own time):",
+        "",
+        "```",
+        "\n".join(r["profile"].strip().splitlines()[:22]),
+        "```",
+    ])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
+    parser.add_argument("--workdir", type=Path, default=Path("bench-out"))
+    parser.add_argument("--mg", type=int, default=120, help="MG episodes for the relabel benchmark")
+    args = parser.parse_args()
+    from benchmarks.bench_learn import bench_sampler, bench_train
+    from benchmarks.bench_relabel import bench_relabel
+
+    t0 = time.time()
+    results: dict[str, Any] = {}
+    results["relabel"] = bench_relabel(args.workdir / "relabel", mg=args.mg)
+    results["sampler"] = bench_sampler()
+    results["train"] = bench_train()
+    try:
+        from benchmarks.bench_inspect import bench_inspect
+    except ImportError:
+        bench_inspect = None
+    if bench_inspect is not None:
+        results["inspect"] = bench_inspect(args.workdir / "inspect")
+    sections = [
+        "# Benchmarks",
+        "",
+        f"`make bench` on {platform.machine()}, {platform.python_version()}, "
+        f"{time.strftime('%Y-%m-%d')}; {time.time() - t0:.0f} s in all. Ratios are measured side by side in this one run.",
+        "",
+        _relabel_section(results["relabel"]),
+        "",
+        "## Window sampler",
+        "",
+        "dtdata's vectorised sampler against a per-item sampler built as robomimic's SequenceDataset builds",
+        "windows (index -> episode and offset, slice each obs key, pad, one dict per item, np.stack collate);",
+        "both produce identical windows (checked before timing).",
+        "",
+        _table(results["sampler"]),
+        "",
+        "## Training step",
+        "",
+        "Forward + backward + AdamW step; `interleaved` has 3 tokens per step like Hugging Face's",
+        "DecisionTransformerModel (GPT-2), `stacked` 1.",
+        "",
+        _table(results["train"]),
+    ]
+    if "inspect" in results:
+        sections += ["", "## Inspect (rerun logging)", "", _table(results["inspect"])]
+    args.out.write_text("\n".join(sections) + "\n")
+    (args.workdir / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    print(args.out.read_text())
+
+
+if __name__ == "__main__":
+    main()
