@@ -41,3 +41,7 @@ class SimulationError(DtdataError):
 
 class ConfigError(DtdataError):
     """A configuration value is out of range or inconsistent."""
+
+
+class EngineError(DtdataError):
+    """Distributed or parallel work failed for a reason of its own (a lost worker, an unreachable cluster)."""

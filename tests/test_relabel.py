@@ -209,3 +209,40 @@ def test_divergence_is_flagged_and_strict_fails(generated, tmp_path):
     eps = Store.open(store).episodes("lift")
     assert eps.filter(eps["fidelity.diverged"])["demo"].to_list() == ["demo_2"]
     assert S.reward_column("dense") in Store.open(store).steps_schema("lift").names
+
+
+def test_interrupted_relabel_resumes_from_finished_shards(relabelled, tmp_path, monkeypatch):
+    """A worker lost mid-run costs only its shard: the re-run replays only what is left, same result."""
+    import dtdata.sim.replay as replay
+
+    path, _ = relabelled
+    clean, broken = tmp_path / "clean", tmp_path / "broken"
+    shutil.copytree(path, clean)
+    shutil.copytree(path, broken)
+    params = RewardParams(horizon=300)
+    run(RelabelConfig(clean, ("semi-sparse",), params, shard_episodes=2))
+
+    real = replay.replay_in_worker
+    calls: list[int] = []
+
+    def dies_on_episode_7(*args):
+        ep = args[-1]
+        calls.append(ep.episode)
+        if ep.episode == 7:
+            raise RuntimeError("worker lost")
+        return real(*args)
+
+    monkeypatch.setattr(replay, "replay_in_worker", dies_on_episode_7)
+    before = snapshot(broken)
+    with pytest.raises(RuntimeError, match="worker lost"):
+        run(RelabelConfig(broken, ("semi-sparse",), params, shard_episodes=2))
+    assert {k: v for k, v in snapshot(broken).items() if not k.startswith(".shards-")} == before
+    assert len(list(broken.glob(".shards-relabel-*/*.parquet"))) == 3  # episodes 0-5 finished, in 3 shards
+
+    calls.clear()
+    monkeypatch.setattr(replay, "replay_in_worker", lambda *a: (calls.append(a[-1].episode), real(*a))[1])
+    result = run(RelabelConfig(broken, ("semi-sparse",), params, shard_episodes=2))
+    assert result.tasks[0].resumed_shards == 3
+    assert min(calls) == 6  # nothing finished before the failure is replayed again
+    assert _steps(broken, ["reward.semi_sparse", "success"]).equals(_steps(clean, ["reward.semi_sparse", "success"]))
+    assert not list(broken.glob(".shards-*"))

@@ -7,7 +7,10 @@ import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
+
+from dtdata.errors import EngineError
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -48,6 +51,11 @@ def map_ordered(
                     yield pending.popleft().result()
             while pending:
                 yield pending.popleft().result()
+        except BrokenProcessPool as exc:
+            raise EngineError(
+                "a worker process died (killed or out of memory); re-run the command to finish: "
+                "completed shards are kept"
+            ) from exc
         finally:
             for f in pending:
                 f.cancel()

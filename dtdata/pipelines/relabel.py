@@ -22,6 +22,7 @@ from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.engines import ENGINES
 from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError
+from dtdata.io.shards import ShardSet
 from dtdata.io.store import Store, Transaction
 from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
 
@@ -42,6 +43,7 @@ class RelabelConfig:
     strict: float | None = None  # fail when any episode's obs deviate by more than this
     fidelity: bool = True
     tasks: tuple[str, ...] | None = None
+    shard_episodes: int = 64  # episodes per resumable shard
 
     def __post_init__(self) -> None:
         if not self.rewards:
@@ -52,6 +54,8 @@ class RelabelConfig:
             raise ConfigError(f"--workers must be >= 1, got {self.workers}")
         if self.engine not in ENGINES:
             raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.shard_episodes < 1:
+            raise ConfigError(f"shard_episodes must be >= 1, got {self.shard_episodes}")
         if self.strict is not None and self.strict < 0:
             raise ConfigError(f"--strict must be >= 0, got {self.strict}")
 
@@ -62,6 +66,7 @@ class TaskSummary:
     rewards: list[str]
     up_to_date: bool
     episodes: int = 0
+    resumed_shards: int = 0
     states: int = 0
     seconds: float = 0.0
     diverged: int = 0
@@ -96,47 +101,61 @@ Progress = Callable[[str, int, int], None]
 def run(config: RelabelConfig, progress: Progress | None = None) -> RelabelResult:
     store = Store.open(config.store)
     tasks = list(config.tasks) if config.tasks else store.tasks
-    summaries = []
+    summaries, shard_sets = [], []
     with store.transaction() as txn:
         for task in tasks:
-            summaries.append(_relabel_task(store, txn, task, config, progress))
+            summary, shards = _relabel_task(store, txn, task, config, progress)
+            summaries.append(summary)
+            shard_sets += [shards] if shards else []
         if any(not s.up_to_date for s in summaries):
             txn.commit()
+    for shards in shard_sets:  # committed: the partial results have served their purpose
+        shards.clear()
     return RelabelResult(store.path, summaries)
 
 
+@dataclass(frozen=True)
+class Shard:
+    """A resumable unit of work: consecutive episodes of one row group of one steps part."""
+
+    id: str
+    part: str
+    row_group: int
+    episodes: tuple[int, ...]
+
+
 def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConfig,
-                  progress: Progress | None) -> TaskSummary:
+                  progress: Progress | None) -> tuple[TaskSummary, ShardSet | None]:
     tm = store.task(task)
-    defs = {}
-    for name in config.rewards:
-        src_kwargs = next(iter(tm["sources"].values()))["env_args"].get("env_kwargs", {})
-        defs[name] = R.definition(name, config.params, src_kwargs)
+    src_kwargs = next(iter(tm["sources"].values()))["env_args"].get("env_kwargs", {})
+    defs = {name: R.definition(name, config.params, src_kwargs) for name in config.rewards}
     have_cols = set(store.steps_schema(task).names)
     if all(tm["rewards"].get(n) == d and S.reward_column(n) in have_cols for n, d in defs.items()):
-        return TaskSummary(task, list(defs), up_to_date=True)
+        return TaskSummary(task, list(defs), up_to_date=True), None
     _check_inputs(store, task)
     t0 = time.perf_counter()
     signals = R.signals_needed(list(defs), config.params)
     eps = store.episodes(task, ["episode", "source", "source_file", "demo", "length"])
     names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
-    total, done = eps.height, 0
+    shards = ShardSet(store.path, "relabel", _shard_key(store, task, defs, signals, config))
+    resumed, done = shards.count(), 0
     fidelity_rows: list[dict[str, Any]] = []
     for entry in store.files(task):
-        env_args = tm["sources"][entry["source"]]["env_args"]
-        columns: dict[str, list[np.ndarray]] = {S.reward_column(n): [] for n in defs}
-        columns[S.SUCCESS] = []
-        inputs = _episode_inputs(store, task, entry)
-        for res in _replay_all(inputs, env_args, task, signals, config, names, entry["name"]):
-            for n in defs:
-                columns[S.reward_column(n)].append(R.get(n).compute(res.signals, config.params))
-            columns[S.SUCCESS].append(res.signals["success"])
-            fidelity_rows.append({"episode": res.episode, **res.fidelity})
-            done += 1
+        plan = _plan_shards(store, entry, config.shard_episodes)
+        todo = [sh for sh in plan if not shards.done(sh.id)]
+        done += sum(len(sh.episodes) for sh in plan) - sum(len(sh.episodes) for sh in todo)
+        results = _replay_all(_shard_inputs(store, task, todo), tm["sources"][entry["source"]]["env_args"],
+                              task, signals, config, names, entry["name"])
+        for sh in todo:
+            shards.write(sh.id, *_shard_result([next(results) for _ in sh.episodes], defs, config.params))
+            done += len(sh.episodes)
             if progress:
-                progress(f"relabel {task}", done, total)
-        txn.set_step_columns(entry["part"], {k: pa.array(np.concatenate(v)) for k, v in columns.items()})
-    summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names)
+                progress(f"relabel {task}", done, eps.height)
+        tables = [shards.read(sh.id) for sh in plan]  # the aggregate step: in plan order, so deterministic
+        fidelity_rows += [row for _, meta in tables for row in meta["fidelity"]]
+        merged = pa.concat_tables([t for t, _ in tables])
+        txn.set_step_columns(entry["part"], {c: merged[c] for c in merged.column_names})
+    summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names, resumed)
     txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
     # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
     stale = [c for c in store.episodes(task).columns
@@ -146,7 +165,33 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     tm_new.pop("quality", None)
     tm_new["rewards"].update(defs)
     tm_new["replay"] = _provenance(signals)
-    return summary
+    return summary, shards
+
+
+def _shard_key(store: Store, task: str, defs: dict, signals: frozenset[str], config: RelabelConfig) -> dict:
+    """Everything a shard's contents depend on: change any of it and old shards are not reused."""
+    files = [(f["name"], f["part"], f["episodes"], f["steps"]) for f in store.files(task)]
+    return {"task": task, "defs": defs, "params": [config.params.horizon, config.params.base],
+            "signals": sorted(signals), "fidelity": config.fidelity, "files": files,
+            "shard_episodes": config.shard_episodes, "converted_at": store.manifest["provenance"].get("converted_at")}
+
+
+def _plan_shards(store: Store, entry: dict[str, Any], size: int) -> list[Shard]:
+    out = []
+    for rg, group in enumerate(store.iter_part_row_groups(entry["part"], [S.EPISODE])):
+        ids = group[S.EPISODE].to_numpy()
+        order = ids[np.r_[0, np.flatnonzero(np.diff(ids)) + 1]].tolist()
+        for k in range(0, len(order), size):
+            out.append(Shard(f"{Path(entry['part']).stem}-{entry['source']}-{rg}-{k // size}", entry["part"], rg,
+                             tuple(order[k : k + size])))
+    return out
+
+
+def _shard_result(results: list[EpisodeSignals], defs: dict, params: R.RewardParams) -> tuple[pa.Table, dict]:
+    cols = {S.reward_column(n): pa.array(np.concatenate([R.get(n).compute(r.signals, params) for r in results]))
+            for n in defs}
+    cols[S.SUCCESS] = pa.array(np.concatenate([r.signals["success"] for r in results]))
+    return pa.table(cols), {"fidelity": [{"episode": r.episode, **r.fidelity} for r in results]}
 
 
 def _check_inputs(store: Store, task: str) -> None:
@@ -163,29 +208,35 @@ def _check_inputs(store: Store, task: str) -> None:
                          episode=row["demo"], field="model_file")
 
 
-def _episode_inputs(store: Store, task: str, entry: dict[str, Any]) -> Iterator[EpisodeInput]:
-    """Episodes of one part in order, read a row group at a time with only the columns replay needs."""
-    have = set(pq.read_schema(store.path / entry["part"]).names)
-    obs_cols = {k: f"obs.{k}" for k in FIDELITY_KEYS if f"obs.{k}" in have}
-    cols = [S.EPISODE, S.STATE, S.ACTION, *obs_cols.values()] + [c for c in (S.REWARD, S.DONE) if c in have]
+def _shard_inputs(store: Store, task: str, shards: list[Shard]) -> Iterator[EpisodeInput]:
+    """The episodes of the shards in order, each row group read once, with only the columns replay needs."""
     specs = store.column_specs(task)
     shas = dict(store.episodes(task, ["episode", "model_sha256"]).iter_rows())
-    for group in store.iter_part_row_groups(entry["part"], cols):
-        ids = group[S.EPISODE].to_numpy()
-        models = _models(store, task, {shas[int(i)] for i in np.unique(ids)})
-        arrays = {c: _to_numpy(group[c], specs[c].shape) for c in cols[1:]}
-        cuts = np.flatnonzero(np.diff(ids)) + 1
-        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(ids)], strict=True):
-            ep = int(ids[lo])
+    cached: tuple[tuple[str, int], dict[str, np.ndarray], np.ndarray] | None = None
+    for sh in shards:
+        if cached is None or cached[0] != (sh.part, sh.row_group):
+            cached = ((sh.part, sh.row_group), *_read_group(store, sh, specs))
+        _, arrays, ids = cached
+        models = _models(store, task, {shas[e] for e in sh.episodes})
+        for ep in sh.episodes:
+            lo, hi = np.searchsorted(ids, ep, "left"), np.searchsorted(ids, ep, "right")
             yield EpisodeInput(
                 episode=ep,
                 model_xml=models[shas[ep]],
                 states=arrays[S.STATE][lo:hi].astype(np.float64, copy=False),
                 actions=arrays[S.ACTION][lo:hi],
-                recorded_obs={k: arrays[c][lo:hi] for k, c in obs_cols.items()},
+                recorded_obs={k: arrays[f"obs.{k}"][lo:hi] for k in FIDELITY_KEYS if f"obs.{k}" in arrays},
                 recorded_reward=arrays[S.REWARD][lo:hi] if S.REWARD in arrays else None,
                 recorded_done=arrays[S.DONE][lo:hi] if S.DONE in arrays else None,
             )
+
+
+def _read_group(store: Store, sh: Shard, specs: dict[str, S.ColumnSpec]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    have = set(pq.read_schema(store.path / sh.part).names)
+    want = [S.STATE, S.ACTION, *(f"obs.{k}" for k in FIDELITY_KEYS), S.REWARD, S.DONE]
+    cols = [c for c in want if c in have]
+    group = pq.ParquetFile(store.path / sh.part).read_row_group(sh.row_group, columns=[S.EPISODE, *cols])
+    return {c: _to_numpy(group[c], specs[c].shape) for c in cols}, group[S.EPISODE].to_numpy()
 
 
 def _models(store: Store, task: str, shas: set[str]) -> dict[str, str]:
@@ -225,7 +276,7 @@ def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:
 
 
 def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, seconds: float,
-               config: RelabelConfig, names: dict[int, tuple[str, str]]) -> TaskSummary:
+               config: RelabelConfig, names: dict[int, tuple[str, str]], resumed: int) -> TaskSummary:
     obs_keys = sorted({k for r in rows for k in r if k.startswith("obs_err.")})
     max_err = {k.removeprefix("obs_err."): max(r.get(k, 0.0) for r in rows) for k in obs_keys}
     worst = {r["episode"]: max((v for k, v in r.items() if k.startswith("obs_err.")), default=0.0) for r in rows}
@@ -241,7 +292,8 @@ def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, s
                 f"({len(over)} episodes over)", file=file, episode=demo, field="obs/" + key.removeprefix("obs_err.")
             )
     return TaskSummary(
-        task=task, rewards=rewards, up_to_date=False, episodes=len(rows), states=int(eps["length"].sum()),
+        task=task, rewards=rewards, up_to_date=False, episodes=len(rows), resumed_shards=resumed,
+        states=int(eps["length"].sum()),
         seconds=seconds, diverged=sum(v > DIVERGED_TOL for v in worst.values()), max_obs_err=max_err,
         reward_mismatch_episodes=sum(1 for r in rows if r.get("reward_mismatch", 0) > 0),
         done_mismatch_episodes=sum(1 for r in rows if r.get("done_mismatch", 0) > 0),
