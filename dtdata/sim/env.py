@@ -10,14 +10,16 @@ robosuite and MuJoCo are imported inside the functions: importing this module co
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
+import json
 import logging
 from collections import OrderedDict
 from typing import Any
 
 import numpy as np
 
-from dtdata.errors import SimulationError
+from dtdata.errors import ConfigError, SimulationError
 
 log = logging.getLogger(__name__)
 
@@ -64,11 +66,10 @@ def task_of(env_name: str) -> str:
 def default_env_args(task: str, *, reward_shaping: bool) -> dict[str, Any]:
     """The env_args dtdata records for `task`, in the shape robomimic's EnvRobosuite.serialize() writes."""
     if task not in TASKS:
-        raise SimulationError(f"unknown task {task!r} (known: {', '.join(TASKS)})", field="task")
+        raise ConfigError(f"unknown task {task!r} (known: {', '.join(TASKS)})", field="task")
     import robosuite
-    from robosuite.controllers import load_composite_controller_config
 
-    controller = load_composite_controller_config(controller="BASIC", robot="Panda")
+    controller = json.loads(_basic_panda_controller())
     env_kwargs: dict[str, Any] = {
         "has_renderer": False,
         "has_offscreen_renderer": False,
@@ -92,6 +93,14 @@ def default_env_args(task: str, *, reward_shaping: bool) -> dict[str, Any]:
         "type": ROBOSUITE_ENV_TYPE,
         "env_kwargs": env_kwargs,
     }
+
+
+@functools.lru_cache(maxsize=1)
+def _basic_panda_controller() -> str:
+    """robosuite's BASIC composite config for a Panda, as JSON: loaded once, since robosuite logs each load."""
+    from robosuite.controllers import load_composite_controller_config
+
+    return json.dumps(load_composite_controller_config(controller="BASIC", robot="Panda"))
 
 
 def translate_controller_config(cfg: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
@@ -128,12 +137,24 @@ def _env_kwargs(env_args: dict[str, Any]) -> dict[str, Any]:
         for cfg in configs if many else [configs]:
             new, ignored = translate_controller_config(cfg)
             if ignored:
-                log.warning(
-                    "controller config %s: robosuite %s ignores %s", cfg.get("type"), "1.5", ", ".join(ignored)
-                )
+                log.warning("controller config %s: robosuite 1.5 ignores %s", cfg.get("type"), ", ".join(ignored))
             translated.append(new)
         kwargs["controller_configs"] = translated if many else translated[0]
     return kwargs
+
+
+class _DropAbsentPartWarnings(logging.Filter):
+    """robosuite warns on every reset that a Panda has no torso, head, base or legs for the standard BASIC
+    composite config to drive; that is expected and would bury anything worth reading."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "but the robot does not have this component" not in record.getMessage()
+
+
+def _quiet_robosuite() -> None:
+    robosuite_log = logging.getLogger("robosuite_logs")
+    if not any(isinstance(f, _DropAbsentPartWarnings) for f in robosuite_log.filters):
+        robosuite_log.addFilter(_DropAbsentPartWarnings())
 
 
 def make_env(
@@ -156,6 +177,7 @@ def make_env(
 
     if env_name not in robosuite.ALL_ENVIRONMENTS:
         raise SimulationError(f"robosuite has no environment {env_name!r}", field="env_args.env_name")
+    _quiet_robosuite()
     kwargs = _env_kwargs(env_args)
     kwargs.update(has_renderer=False, ignore_done=True, use_camera_obs=False)
     if render:
@@ -264,6 +286,8 @@ def observe(env: Any) -> dict[str, np.ndarray]:
     `object` is robosuite's object-state; every robot key is kept except proprio-state. Some sensors read
     other sensors' values from the observation cache (object-to-eef poses), which after a reset or restore is
     empty or holds an older state: two forced passes make every entry describe the current state.
+    `robot0_joint_acc` is MuJoCo's qacc and so depends on data.ctrl as well: robomimic extracts observations
+    from freshly reset data (ctrl zero), and so does generate; after env.step it reflects the last torques.
     """
     env._update_observables(force=True)
     env._update_observables(force=True)
@@ -277,16 +301,65 @@ def observe(env: Any) -> dict[str, np.ndarray]:
     return out
 
 
-def step_to_next_state(env: Any, state: np.ndarray, action: np.ndarray) -> np.ndarray:
+def step_to_next_state(
+    env: Any,
+    state: np.ndarray,
+    action: np.ndarray,
+    *,
+    initial_state: np.ndarray | None = None,
+    previous_actions: np.ndarray | None = None,
+) -> np.ndarray:
     """The state after `action` from `state`: how relabelling gets the unstored final state s_N.
 
-    After a model load or set_state the part controllers still hold the pose of their last update
-    (`new_update` False), so the step would aim from there; marking them stale makes the stepped state match
-    the recorded rollout to ~1e-5.
+    robosuite keeps controller state that a flattened state does not hold; see `restore_controllers`.
+    Given the episode's first state and the actions before `state`, the stepped state matches the recorded
+    rollout to ~1e-8 (MuJoCo's solver warm start is the rest); without them it can be off by ~1e-2 in
+    velocities, mostly of the gripper fingers.
     """
     set_state(env, state)
+    restore_controllers(env, initial_state=initial_state, previous_actions=previous_actions)
+    env.step(np.asarray(action, dtype=np.float64))
+    return get_state(env)
+
+
+def restore_controllers(
+    env: Any, *, initial_state: np.ndarray | None = None, previous_actions: np.ndarray | None = None
+) -> None:
+    """Rebuild the controller state a rollout would have at the current (set) state.
+
+    Three things: the part controllers hold the pose of their last update (`new_update` False after a load or
+    set_state), so they are marked stale; OSC's nullspace term pulls the arm towards the joint positions it
+    was created at, which for a recorded episode are those of its first state (`initial_state`); and grippers
+    integrate their command (a Panda finger command moves 0.2 per step towards the action's sign), which
+    `previous_actions` (actions[0..t-1] of the episode) rebuild from the reset value.
+    """
+    refresh_controllers(env)
+    if initial_state is not None:
+        qpos = np.asarray(initial_state, dtype=np.float64)[1 : 1 + int(env.sim.model.nq)]
+        for robot in env.robots:
+            for controller in robot.composite_controller.part_controllers.values():
+                if hasattr(controller, "initial_joint") and hasattr(controller, "qpos_index"):
+                    controller.initial_joint = np.array(qpos[controller.qpos_index])
+    if previous_actions is not None:
+        replay_gripper_commands(env, previous_actions)
+
+
+def refresh_controllers(env: Any) -> None:
+    """Make every part controller re-read the robot's pose at its next update (after set_state or a load)."""
     for robot in env.robots:
         for controller in robot.composite_controller.part_controllers.values():
             controller.new_update = True
-    env.step(np.asarray(action, dtype=np.float64))
-    return get_state(env)
+
+
+def replay_gripper_commands(env: Any, previous_actions: np.ndarray) -> None:
+    """Set each gripper's integrated command to what `previous_actions` (from an episode start) leave it at."""
+    actions = np.asarray(previous_actions, dtype=np.float64).reshape(-1, int(env.action_dim))
+    offset = 0
+    for robot in env.robots:
+        controller = robot.composite_controller
+        for part, gripper in controller.grippers.items():
+            start, end = controller._action_split_indexes[part]
+            gripper.current_action = np.zeros(gripper.dof)  # what robot.reset() sets at an episode start
+            for row in actions[:, offset + start : offset + end]:
+                gripper.format_action(row)
+        offset += int(robot.action_dim)

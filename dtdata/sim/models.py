@@ -86,9 +86,15 @@ class ModelPatcher:
         import mujoco
 
         self.model = model
+        self.current_xml = base_xml  # the XML whose full compile the live model equals
         reduced_xml, self.base_fp = reduce_xml(base_xml)
-        self.base_reduced = mujoco.MjModel.from_xml_string(reduced_xml)
+        try:
+            self.base_reduced = mujoco.MjModel.from_xml_string(reduced_xml)
+        except ValueError:  # bodies that weigh only through their meshes (Can's objects): no patching
+            self.base_reduced = None
         self._touched: set[tuple[str, int, int]] = set()  # (field, reduced row, model row)
+        if self.base_reduced is None:
+            return
         self._index = {
             prefix: {name: i for i, name in enumerate(_names(model, obj, getattr(model, size)))}
             for prefix, (size, obj) in _ENTITIES.items()
@@ -108,6 +114,10 @@ class ModelPatcher:
         """Make the live model the model of `xml`; False when that cannot be exact (then compile in full)."""
         import mujoco
 
+        if xml == self.current_xml:  # robomimic Can demos all share one model
+            return True
+        if self.base_reduced is None:
+            return False
         reduced_xml, fingerprint = reduce_xml(xml)
         if fingerprint != self.base_fp:
             return False
@@ -128,6 +138,7 @@ class ModelPatcher:
         self._touched |= {(f, r, i) for f, r, i in writes}
         self._patch_bvh(reduced, {i for f, _, i in writes if f.startswith("body_")})
         mujoco.mj_setConst(self.model, mujoco.MjData(self.model))
+        self.current_xml = xml
         return True
 
     def _rows_to_write(self, reduced: Any) -> list[tuple[str, int, int]] | None:

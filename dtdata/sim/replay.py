@@ -100,8 +100,11 @@ class Replayer:
                 self._compare_obs(ep, k, obs_err)
             if k > 0:
                 self._signals_at(k - 1, success, dense)
-        prepare_final_step(self.env, ep.actions[: n - 1])
-        final = E.step_to_next_state(self.env, ep.states[n - 1], ep.actions[n - 1])
+        # a flattened state holds no controller state: rebuild it from the episode (E.restore_controllers), and
+        # zero the solver warm start so the result does not depend on what the env replayed before
+        self.env.sim.data.qacc_warmstart[:] = 0.0
+        final = E.step_to_next_state(self.env, ep.states[n - 1], ep.actions[n - 1],
+                                     initial_state=ep.states[0], previous_actions=ep.actions[: n - 1])
         E.set_state(self.env, final)
         self._signals_at(n - 1, success, dense)
         signals = {"success": success}
@@ -142,44 +145,21 @@ class Replayer:
         return out
 
 
-def prepare_final_step(env: Any, actions_before: np.ndarray) -> None:
-    """Make the env's hidden controller state what the recording had before the last action.
-
-    A flattened state holds no controller state, but robosuite's grippers integrate their command
-    (PandaGripper: current_action += ±speed per step), so stepping from a restored state with a fresh
-    gripper closes or opens it at the wrong force: in checks on generated Lift demos, the stepped state was
-    off by up to 0.15 without this and by < 1e-7 with it. The command is rebuilt by running the gripper's own
-    format_action over the recorded actions. The solver warm start is zeroed, so the result does not depend
-    on which episode the env replayed before.
-    """
-    env.sim.data.qacc_warmstart[:] = 0.0
-    offset = 0
-    for robot in env.robots:
-        for arm in robot.arms:
-            gripper = robot.gripper.get(arm) if isinstance(robot.gripper, dict) else None
-            split = robot._action_split_indexes.get(robot.get_gripper_name(arm))
-            if gripper is None or split is None or not hasattr(gripper, "current_action"):
-                continue
-            lo, hi = split
-            gripper.current_action = np.zeros(gripper.dof)
-            for a in actions_before[:, offset + lo : offset + hi]:
-                gripper.format_action(a)
-        offset += robot.action_dim
-
-
 def observe_fidelity(env: Any) -> dict[str, np.ndarray]:
     """Only the observations fidelity compares (end-effector and object), for the current forwarded state.
 
-    Object sensors read the end-effector pose and the object's own pose from the observation cache, so eef
-    sensors update first and object sensors in their registration order (pose before relative pose): one
-    pass leaves every value describing this state.
+    Object sensors read other sensors' values from the observation cache (the end-effector pose; PickPlace's
+    relative poses read an inactive gripper-frame pose sensor registered after them), so eef sensors update first and two passes
+    leave every value describing this state: one pass left Can's object-to-eef values off by up to 0.87.
     """
     obs = env._observables
     pf = env.robots[0].robot_model.naming_prefix
     eef = [n for n in obs if n.startswith(pf) and "eef" in n]
-    objects = [n for n, o in obs.items() if o.modality == "object" and o.is_enabled() and o.is_active()]
-    for name in eef + objects:
-        obs[name].update(timestep=env.model_timestep, obs_cache=env._obs_cache, force=True)
+    objects = [n for n, o in obs.items() if o.modality == "object"]
+    for _ in range(2):  # inactive sensors too: others read their cached values
+        for name in eef + objects:
+            obs[name].update(timestep=env.model_timestep, obs_cache=env._obs_cache, force=True)
+    objects = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
     out = {"robot0_eef_pos": np.array(obs[f"{pf}eef_pos"].obs)}
     if objects:
         out["object"] = np.concatenate([np.atleast_1d(np.array(obs[n].obs)) for n in objects])
