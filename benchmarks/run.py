@@ -65,6 +65,9 @@ def main() -> None:
     t0 = time.time()
     results: dict[str, Any] = {}
     results["relabel"] = bench_relabel(args.workdir / "relabel", mg=args.mg)
+    from benchmarks.bench_convert import bench_convert
+
+    results["convert"] = bench_convert([args.workdir / "relabel" / "data" / "lift_mg.hdf5"], args.workdir)
     results["sampler"] = bench_sampler()
     results["train"] = bench_train()
     try:
@@ -80,6 +83,13 @@ def main() -> None:
         f"{time.strftime('%Y-%m-%d')}; {time.time() - t0:.0f} s in all. Ratios are measured side by side in this one run.",
         "",
         _relabel_section(results["relabel"]),
+        "",
+        "## Convert",
+        "",
+        "`dtdata convert` of the same MG file (store writes, manifest and commit included) beside a plain h5py",
+        "read of every dataset of every demo, best of 3 each.",
+        "",
+        _table(results["convert"]),
         "",
         "## Window sampler",
         "",

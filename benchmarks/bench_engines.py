@@ -1,0 +1,127 @@
+"""Relabel on Ray against the local process pool, on the same store and machine, and the per-episode replay cost
+that docs/scale.md extrapolates from.
+
+- engines: the same generated Lift store (PH, MH, MG files) relabelled end to end by `dtdata relabel` with the
+  local pool and with Ray, both 2 workers, alternating, best of `repeats`. Ray is started before the clock
+  (a cluster is up before a job is submitted); its start-up is reported apart. The per-episode overhead is
+  (t_ray - t_local) / episodes.
+- cost model: each episode's replay timed inside one in-process relabel (1 worker) and fitted as
+  seconds = fixed + per_state * length, per task (Lift, and Can when `can` > 0); the first episode, which
+  builds the env, is left out of the fit and reported apart.
+
+`python -m benchmarks.bench_engines [--workdir DIR]` prints the results as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+WORKERS = 2
+
+
+def _store(workdir: Path, task: str, ph: int, mh: int, mg: int) -> Path:
+    from dtdata.pipelines.convert import ConvertConfig
+    from dtdata.pipelines.convert import run as convert
+    from dtdata.pipelines.generate import GenerateConfig
+    from dtdata.pipelines.generate import run as generate
+
+    store = workdir / f"{task}-store"
+    if not (store / "dtdata.json").exists():
+        files = generate(GenerateConfig(out_dir=workdir / f"{task}-gen", task=task, seed=0, ph=ph, mh=mh, mg=mg)).files
+        convert(ConvertConfig(tuple(files[s] for s in ("ph", "mh", "mg") if s in files), store))
+    return store
+
+
+def _relabel(store: Path, dst: Path, **kw: Any) -> tuple[float, Any]:
+    from dtdata.pipelines.relabel import RelabelConfig, run
+
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(store, dst)
+    t0 = time.perf_counter()
+    result = run(RelabelConfig(dst, **kw))
+    return time.perf_counter() - t0, result.tasks[0]
+
+
+def episode_costs(store: Path, workdir: Path) -> dict[str, Any]:
+    """Per-episode replay seconds in one in-process relabel, fitted as fixed + per_state * length."""
+    import dtdata.sim.replay as replay
+
+    real, timed = replay.replay_in_worker, []
+
+    def timing(*args: Any) -> Any:
+        t0 = time.perf_counter()
+        out = real(*args)
+        timed.append((len(args[-1].states), time.perf_counter() - t0))
+        return out
+
+    replay.replay_in_worker = timing
+    replay._WORKER.clear()  # the first episode builds the env, as in a fresh worker
+    try:
+        total, summary = _relabel(store, workdir / "costs", workers=1)
+    finally:
+        replay.replay_in_worker = real
+    lengths, seconds = np.array(timed[1:], dtype=np.float64).T
+    per_state, fixed = np.polyfit(lengths, seconds, 1)
+    return {
+        "episodes": summary.episodes, "states": summary.states, "relabel_s": total,
+        "s_per_episode": total / summary.episodes, "replay_s_per_episode": float(seconds.mean()),
+        "fit_fixed_s": float(fixed), "fit_per_state_s": float(per_state), "first_episode_s": timed[0][1],
+        "mean_length": float(lengths.mean()),
+        "io_and_commit_s_per_episode": (total - sum(s for _, s in timed)) / summary.episodes,
+    }
+
+
+def engines_compare(store: Path, workdir: Path, repeats: int) -> dict[str, Any]:
+    import ray
+
+    t0 = time.perf_counter()
+    ray.init(num_cpus=WORKERS, include_dashboard=False, log_to_driver=False)
+    ray_start = time.perf_counter() - t0
+    times: dict[str, list[float]] = {"local": [], "ray": []}
+    try:
+        for _ in range(repeats):
+            for engine in ("local", "ray"):
+                seconds, summary = _relabel(store, workdir / f"engine-{engine}", engine=engine, workers=WORKERS)
+                times[engine].append(seconds)
+    finally:
+        ray.shutdown()
+    local, on_ray = min(times["local"]), min(times["ray"])
+    eps = summary.episodes
+    return {
+        "episodes": eps, "states": summary.states, "files": 3, "workers": WORKERS, "ray_start_s": ray_start,
+        "local_s": local, "ray_s": on_ray, "local_runs_s": times["local"], "ray_runs_s": times["ray"],
+        "ray_over_local": on_ray / local, "overhead_s_per_episode": (on_ray - local) / eps,
+        "local_s_per_episode": local / eps, "ray_s_per_episode": on_ray / eps,
+    }
+
+
+def bench_engines(workdir: Path, *, ph: int = 8, mh: int = 12, mg: int = 40, can: int = 6,
+                  repeats: int = 2) -> dict[str, Any]:
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    lift = _store(workdir, "lift", ph, mh, mg)
+    out: dict[str, Any] = {"engines": engines_compare(lift, workdir, repeats), "lift": episode_costs(lift, workdir)}
+    if can:
+        out["can"] = episode_costs(_store(workdir, "can", can // 2, 0, can - can // 2), workdir)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workdir", type=Path, default=Path("bench-out/engines"))
+    parser.add_argument("--mg", type=int, default=40, help="Lift MG episodes (PH 8, MH 12 beside them)")
+    parser.add_argument("--can", type=int, default=6, help="Can episodes (half PH, half MG) for the cost model (0: none)")
+    args = parser.parse_args()
+    result = bench_engines(args.workdir, mg=args.mg, can=args.can)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
