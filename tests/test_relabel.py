@@ -64,10 +64,8 @@ def test_rewards_match_robosuite_on_forwarded_states(relabelled):
         # the final transition: one step of the last action from the last recorded state
         env2 = E.make_env(args)
         E.restore_model(env2, store.model_xml("lift", row["model_sha256"]), cache=False)
-        gripper = env2.robots[0].gripper["right"]  # its command integrates over the recorded actions
-        for a in actions[:-1]:
-            gripper.format_action(a[-1:])
-        final = E.step_to_next_state(env2, states[-1], actions[-1])
+        final = E.step_to_next_state(env2, states[-1], actions[-1], initial_state=states[0],
+                                     previous_actions=actions[:-1])
         env2.sim.set_state_from_flattened(final)
         env2.sim.forward()
         assert abs(env2.reward(None) - dense[-1]) < 1e-9
