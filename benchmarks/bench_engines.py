@@ -5,6 +5,9 @@ that docs/scale.md extrapolates from.
   local pool and with Ray, both 2 workers, alternating, best of `repeats`. Ray is started before the clock
   (a cluster is up before a job is submitted); its start-up is reported apart. The per-episode overhead is
   (t_ray - t_local) / episodes.
+- dispatch: the engines alone, mapping a function that only reads its item over episode-sized inputs (a Lift
+  MG episode: 150 states, actions and fidelity obs), so the per-item cost of shipping work and results is
+  measured without the replay's noise: (t(n items) - t(2 items)) / (n - 2), pool start-up cancelled out.
 - cost model: each episode's replay timed inside one in-process relabel (1 worker) and fitted as
   seconds = fixed + per_state * length, per task (Lift, and Can when `can` > 0); the first episode, which
   builds the env, is left out of the fit and reported apart.
@@ -49,6 +52,38 @@ def _relabel(store: Path, dst: Path, **kw: Any) -> tuple[float, Any]:
     return time.perf_counter() - t0, result.tasks[0]
 
 
+def _touch(item: Any) -> int:
+    return int(item.episode)
+
+
+def _fake_episodes(n: int, length: int = 150) -> list[Any]:
+    from dtdata.sim.replay import EpisodeInput
+
+    rng = np.random.default_rng(0)
+    return [EpisodeInput(i, "<mujoco/>", rng.normal(size=(length, 32)), rng.normal(size=(length, 7)).astype(np.float32),
+                         {"robot0_eef_pos": rng.normal(size=(length, 3)), "object": rng.normal(size=(length, 10))})
+            for i in range(n)]
+
+
+def dispatch_overhead(n: int = 400) -> dict[str, Any]:
+    """Per-item seconds of each engine's map, pool start-up excluded, on episode-sized inputs."""
+    from dtdata.engines import get_engine
+
+    items = _fake_episodes(n)
+    out: dict[str, Any] = {"items": n}
+    for name in ("local", "ray"):
+        engine = get_engine(name, workers=WORKERS)
+        runs = {}
+        for k in (2, n):
+            t0 = time.perf_counter()
+            assert list(engine.map(_touch, items[:k])) == list(range(k))
+            runs[k] = time.perf_counter() - t0
+        out[f"{name}_start_s"] = runs[2]
+        out[f"{name}_s_per_item"] = (runs[n] - runs[2]) / (n - 2)
+    out["ray_minus_local_s_per_item"] = out["ray_s_per_item"] - out["local_s_per_item"]
+    return out
+
+
 def episode_costs(store: Path, workdir: Path) -> dict[str, Any]:
     """Per-episode replay seconds in one in-process relabel, fitted as fixed + per_state * length."""
     import dtdata.sim.replay as replay
@@ -86,6 +121,7 @@ def engines_compare(store: Path, workdir: Path, repeats: int) -> dict[str, Any]:
     ray_start = time.perf_counter() - t0
     times: dict[str, list[float]] = {"local": [], "ray": []}
     try:
+        dispatch = dispatch_overhead()
         for _ in range(repeats):
             for engine in ("local", "ray"):
                 seconds, summary = _relabel(store, workdir / f"engine-{engine}", engine=engine, workers=WORKERS)
@@ -98,7 +134,7 @@ def engines_compare(store: Path, workdir: Path, repeats: int) -> dict[str, Any]:
         "episodes": eps, "states": summary.states, "files": 3, "workers": WORKERS, "ray_start_s": ray_start,
         "local_s": local, "ray_s": on_ray, "local_runs_s": times["local"], "ray_runs_s": times["ray"],
         "ray_over_local": on_ray / local, "overhead_s_per_episode": (on_ray - local) / eps,
-        "local_s_per_episode": local / eps, "ray_s_per_episode": on_ray / eps,
+        "local_s_per_episode": local / eps, "ray_s_per_episode": on_ray / eps, "dispatch": dispatch,
     }
 
 

@@ -224,7 +224,7 @@ def test_interrupted_relabel_resumes_from_finished_shards(relabelled, tmp_path, 
     calls: list[int] = []
 
     def dies_on_episode_7(*args):
-        ep = args[-1]
+        ep = args[-1][1]
         calls.append(ep.episode)
         if ep.episode == 7:
             raise RuntimeError("worker lost")
@@ -238,7 +238,7 @@ def test_interrupted_relabel_resumes_from_finished_shards(relabelled, tmp_path, 
     assert len(list(broken.glob(".shards-relabel-*/*.parquet"))) == 3  # episodes 0-5 finished, in 3 shards
 
     calls.clear()
-    monkeypatch.setattr(replay, "replay_in_worker", lambda *a: (calls.append(a[-1].episode), real(*a))[1])
+    monkeypatch.setattr(replay, "replay_in_worker", lambda *a: (calls.append(a[-1][1].episode), real(*a))[1])
     result = run(RelabelConfig(broken, ("semi-sparse",), params, shard_episodes=2))
     assert result.tasks[0].resumed_shards == 3
     assert min(calls) == 6  # nothing finished before the failure is replayed again

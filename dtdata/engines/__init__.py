@@ -1,7 +1,11 @@
-"""Engines run per-episode work: a local process pool by default.
+"""Engines run per-episode work: a local process pool by default, Ray for clusters.
 
 An engine has one method, `map(fn, items, args=()) -> iterator of fn(*args, item)` in input order; `fn`
-must be a module-level function (it is pickled to the workers).
+must be a module-level function (it is pickled to the workers). Every engine gives the same results and the
+same failures: an exception raised by `fn` arrives as itself (type, message, file, episode, field), and a
+worker process lost mid-run (killed, out of memory, its node gone) raises `dtdata.errors.EngineError`.
+
+Only the standard library is imported here: the local pool and ray are imported when an engine runs.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ from typing import Any
 
 from dtdata.errors import ConfigError
 
-ENGINES = ("local",)
+ENGINES = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -25,7 +29,33 @@ class LocalEngine:
         return map_ordered(fn, items, workers=self.workers, args=args)
 
 
-def get_engine(name: str, *, workers: int = 1, address: str | None = None) -> LocalEngine:
+@dataclass(frozen=True)
+class RayEngine:
+    """Ray actors, one CPU each; `address` None joins the running instance or RAY_ADDRESS, else starts one."""
+
+    workers: int = 1
+    address: str | None = None
+
+    def map(self, fn: Callable[..., Any], items: Iterable[Any], args: tuple[Any, ...] = ()) -> Iterator[Any]:
+        from dtdata.engines.ray import map_ordered
+
+        return map_ordered(fn, items, workers=self.workers, address=self.address, args=args)
+
+
+Engine = LocalEngine | RayEngine
+
+
+def get_engine(name: str, *, workers: int = 1, address: str | None = None) -> Engine:
+    """The engine called `name`; a ConfigError for an unknown name, or for ray when it is not installed."""
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
     if name == "local":
+        if address is not None:
+            raise ConfigError("--address is for --engine ray")
         return LocalEngine(workers)
+    if name == "ray":
+        from dtdata.engines.ray import require_ray
+
+        require_ray()
+        return RayEngine(workers, address)
     raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {name!r}")

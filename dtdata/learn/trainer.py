@@ -5,6 +5,11 @@ Schedule: linear warm-up over `warmup_steps`, then constant (as the DT reference
 weight decay on matrices and embeddings only (nanoGPT's grouping), gradient norm clipping. Runs are seeded:
 on CPU two runs with one config give identical losses. Files are written beside their target under a
 temporary name and renamed into place when complete.
+
+Under torchrun (learn/distributed.py) the same call trains data-parallel: the model is wrapped in
+DistributedDataParallel, each rank samples its own windows (seed + rank, batch_size windows per rank), the
+logged loss is the mean over ranks, and only rank 0 writes checkpoint.pt and metrics.parquet. The checkpoint
+holds the unwrapped Policy's weights, so it loads exactly like a single-process one.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from dtdata.learn import distributed
 from dtdata.learn.model import ModelConfig, Policy
 from dtdata.learn.windows import EpisodeArrays, Normalizer, WindowSampler, episode_returns, make_dataloader
 
@@ -158,6 +164,17 @@ def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+class _Loss(torch.nn.Module):
+    """The policy's training loss as a module's forward, which DistributedDataParallel needs to sync gradients."""
+
+    def __init__(self, policy: Policy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.policy.loss(batch)
+
+
 @dataclass
 class _Curve:
     """Per-step training record, written to metrics.parquet."""
@@ -181,9 +198,11 @@ def _fit(
     curve = _Curve(np.zeros(cfg.steps), np.zeros(cfg.steps), np.zeros(cfg.steps))
     pending: list[torch.Tensor] = []  # losses not yet read back, so a GPU is not synced every step
     start = time.perf_counter()
+    step_loss = distributed.wrap(_Loss(policy), device)  # DDP under torchrun, else the plain loss
+    main = distributed.is_main()
     policy.train()
     for i, batch in enumerate(make_dataloader(sampler, cfg.batch_size, cfg.steps, device)):
-        loss = policy.loss(batch)
+        loss = step_loss(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
@@ -194,14 +213,15 @@ def _fit(
         curve.elapsed_s[i] = time.perf_counter() - start
         step = i + 1
         if step % cfg.log_every == 0 or step == cfg.steps:
-            values = torch.stack(pending).cpu().numpy().astype(np.float64)
+            values = distributed.mean_over_ranks(torch.stack(pending)).cpu().numpy().astype(np.float64)
             curve.loss[step - len(values) : step] = values
             pending.clear()
             curve.last_mean = float(values.mean())
             if not math.isfinite(curve.last_mean):
                 raise FloatingPointError(f"training loss is {curve.last_mean} at step {step}; try a lower lr")
-            log.info("step %d/%d loss %.4f lr %.2e", step, cfg.steps, curve.last_mean, curve.lr[i])
-            if progress is not None:
+            if main:
+                log.info("step %d/%d loss %.4f lr %.2e", step, cfg.steps, curve.last_mean, curve.lr[i])
+            if progress is not None and main:
                 progress(step, curve.last_mean)
     policy.eval()
     return curve
@@ -222,30 +242,26 @@ def train(
             f"the model expects {model_config.state_dim}, {model_config.act_dim}"
         )
     cfg = train_config
-    device = resolve_device(cfg.device)
+    device = distributed.rank_device(resolve_device(cfg.device), distributed.world_from_env())
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     normalizer = Normalizer.from_data(data.states)
-    sampler = WindowSampler(data, model_config.context, rtg_scale, normalizer, seed=cfg.seed)
-    with _reproducible(cfg.seed, device):
-        policy = Policy(model_config).to(device)
-        log.info("training %s params on %s for %d steps", f"{policy.n_params():,}", device, cfg.steps)
-        curve = _fit(policy, sampler, cfg, device, progress)
     target = target_return_stats(data)
     checkpoint_path, metrics_path = out_dir / CHECKPOINT_NAME, out_dir / METRICS_NAME
-    _save_checkpoint(
-        checkpoint_path,
-        {
-            "format": CHECKPOINT_FORMAT,
-            "model": policy.state_dict(),
-            "model_config": asdict(model_config),
-            "normalizer": normalizer.to_dict(),
-            "rtg_scale": float(rtg_scale),
-            "target_return": target,
-            "train_config": asdict(cfg),
-        },
-    )
-    _write_metrics(metrics_path, np.arange(1, cfg.steps + 1), curve)
+    with distributed.process_group(device) as world, _reproducible(cfg.seed, device):
+        sampler = WindowSampler(data, model_config.context, rtg_scale, normalizer, seed=cfg.seed + world.rank)
+        policy = Policy(model_config).to(device)  # the same initial weights on every rank
+        if world.distributed:
+            torch.manual_seed(cfg.seed + world.rank)  # dropout masks differ by rank, like the windows
+        if world.is_main:
+            log.info("training %s params on %s for %d steps (%d ranks)", f"{policy.n_params():,}", device,
+                     cfg.steps, world.world_size)
+        curve = _fit(policy, sampler, cfg, device, progress)
+        if world.is_main:
+            payload = _checkpoint(policy, model_config, normalizer, rtg_scale, target, cfg)
+            _save_checkpoint(checkpoint_path, payload)
+            _write_metrics(metrics_path, np.arange(1, cfg.steps + 1), curve)
+        distributed.barrier()  # no rank returns before the files are there
     return TrainResult(
         checkpoint_path=checkpoint_path,
         metrics_path=metrics_path,
@@ -257,6 +273,19 @@ def train(
         target_return=target,
         policy=policy,
     )
+
+
+def _checkpoint(policy: Policy, model_config: ModelConfig, normalizer: Normalizer, rtg_scale: float,
+                target: dict[str, float], cfg: TrainConfig) -> dict[str, Any]:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "model": policy.state_dict(),  # the bare Policy's, never the DDP wrapper's
+        "model_config": asdict(model_config),
+        "normalizer": normalizer.to_dict(),
+        "rtg_scale": float(rtg_scale),
+        "target_return": target,
+        "train_config": asdict(cfg),
+    }
 
 
 def load_policy(checkpoint_path: Path, device: str = "cpu") -> tuple[Policy, PolicyMetadata]:

@@ -138,20 +138,29 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     eps = store.episodes(task, ["episode", "source", "source_file", "demo", "length"])
     names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
     shards = ShardSet(store.path, "relabel", _shard_key(store, task, defs, signals, config))
-    resumed, done = shards.count(), 0
+    resumed = shards.count()
+    plans = [(entry, _plan_shards(store, entry, config.shard_episodes)) for entry in store.files(task)]
+    todo = [(entry, sh) for entry, plan in plans for sh in plan if not shards.done(sh.id)]
+    done = eps.height - sum(len(sh.episodes) for _, sh in todo)
+    # one map over every file: the workers and their envs are built once per task, not once per file
+    from dtdata.engines import get_engine
+
+    engine = get_engine(config.engine, workers=config.workers, address=config.address)  # usage errors first
+    results = _replay_all(store, task, todo, signals, config, engine)
+    for entry, sh in todo:
+        try:
+            batch = [next(results) for _ in sh.episodes]
+        except DtdataError as exc:
+            file, demo = names.get(exc.episode, (entry["name"], None)) if isinstance(exc.episode, int) \
+                else (entry["name"], None)
+            raise SimulationError(exc.message, file=file, episode=demo, field=exc.field) from exc
+        shards.write(sh.id, *_shard_result(batch, defs, config.params))
+        done += len(sh.episodes)
+        if progress:
+            progress(f"relabel {task}", done, eps.height)
     fidelity_rows: list[dict[str, Any]] = []
-    for entry in store.files(task):
-        plan = _plan_shards(store, entry, config.shard_episodes)
-        todo = [sh for sh in plan if not shards.done(sh.id)]
-        done += sum(len(sh.episodes) for sh in plan) - sum(len(sh.episodes) for sh in todo)
-        results = _replay_all(_shard_inputs(store, task, todo), tm["sources"][entry["source"]]["env_args"],
-                              task, signals, config, names, entry["name"])
-        for sh in todo:
-            shards.write(sh.id, *_shard_result([next(results) for _ in sh.episodes], defs, config.params))
-            done += len(sh.episodes)
-            if progress:
-                progress(f"relabel {task}", done, eps.height)
-        tables = [shards.read(sh.id) for sh in plan]  # the aggregate step: in plan order, so deterministic
+    for entry, plan in plans:  # the aggregate step: in plan order, so deterministic
+        tables = [shards.read(sh.id) for sh in plan]
         fidelity_rows += [row for _, meta in tables for row in meta["fidelity"]]
         merged = pa.concat_tables([t for t, _ in tables])
         txn.set_step_columns(entry["part"], {c: merged[c] for c in merged.column_names})
@@ -208,7 +217,7 @@ def _check_inputs(store: Store, task: str) -> None:
                          episode=row["demo"], field="model_file")
 
 
-def _shard_inputs(store: Store, task: str, shards: list[Shard]) -> Iterator[EpisodeInput]:
+def _shard_inputs(store: Store, task: str, shards: list[Shard]) -> Iterator[tuple[Shard, EpisodeInput]]:
     """The episodes of the shards in order, each row group read once, with only the columns replay needs."""
     specs = store.column_specs(task)
     shas = dict(store.episodes(task, ["episode", "model_sha256"]).iter_rows())
@@ -220,7 +229,7 @@ def _shard_inputs(store: Store, task: str, shards: list[Shard]) -> Iterator[Epis
         models = _models(store, task, {shas[e] for e in sh.episodes})
         for ep in sh.episodes:
             lo, hi = np.searchsorted(ids, ep, "left"), np.searchsorted(ids, ep, "right")
-            yield EpisodeInput(
+            yield sh, EpisodeInput(
                 episode=ep,
                 model_xml=models[shas[ep]],
                 states=arrays[S.STATE][lo:hi].astype(np.float64, copy=False),
@@ -251,18 +260,15 @@ def _to_numpy(col: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
     return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), *shape)
 
 
-def _replay_all(inputs: Iterator[EpisodeInput], env_args: dict[str, Any], task: str, signals: frozenset[str],
-                config: RelabelConfig, names: dict[int, tuple[str, str]], file_name: str) -> Iterator[EpisodeSignals]:
-    from dtdata.engines import get_engine
+def _replay_all(store: Store, task: str, todo: list[tuple[dict[str, Any], Shard]], signals: frozenset[str],
+                config: RelabelConfig, engine: Any) -> Iterator[EpisodeSignals]:
     from dtdata.sim.replay import replay_in_worker
 
-    key = f"{task}:{hash(repr(sorted(env_args.items(), key=str)))}:{sorted(signals)}:{config.fidelity}"
-    engine = get_engine(config.engine, workers=config.workers, address=config.address)
-    try:
-        yield from engine.map(replay_in_worker, inputs, args=(key, env_args, task, signals, config.fidelity))
-    except DtdataError as exc:
-        file, demo = names.get(exc.episode, (file_name, exc.episode)) if isinstance(exc.episode, int) else (file_name, None)
-        raise SimulationError(exc.message, file=file, episode=demo, field=exc.field) from exc
+    sources = store.task(task)["sources"]
+    env_of = {sh.id: sources[entry["source"]]["env_args"] for entry, sh in todo}
+    inputs = _shard_inputs(store, task, [sh for _, sh in todo])
+    items = ((env_of[sh.id], ep) for sh, ep in inputs)
+    yield from engine.map(replay_in_worker, items, args=(task, signals, config.fidelity))
 
 
 def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:

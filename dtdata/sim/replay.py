@@ -171,8 +171,13 @@ def observe_fidelity(env: Any) -> dict[str, np.ndarray]:
 _WORKER: dict[str, Replayer] = {}
 
 
-def replay_in_worker(key: str, env_args: dict[str, Any], task: str, signals: frozenset[str], fidelity: bool,
-                     ep: EpisodeInput) -> EpisodeSignals:
+def replay_in_worker(task: str, signals: frozenset[str], fidelity: bool,
+                     item: tuple[dict[str, Any], EpisodeInput]) -> EpisodeSignals:
+    """One episode, in a worker that keeps one Replayer per env_args (sources of a task may differ)."""
+    import json
+
+    env_args, ep = item
+    key = json.dumps([task, env_args, sorted(signals), fidelity], sort_keys=True, default=str)
     try:
         replayer = _WORKER.get(key)
         if replayer is None:
