@@ -18,6 +18,7 @@ from dtdata import schemas as S
 from dtdata.io.store import Store
 from dtdata.pipelines.convert import ConvertConfig
 from dtdata.pipelines.convert import run as convert
+from dtdata.rewards import semi_sparse_from
 from tests.factories import make_file
 
 REWARDS_MANIFEST = {"dense": {"reward_scale": 1.0}, "sparse": {}, "semi-sparse": {"horizon": 500, "base": "dense"}}
@@ -37,16 +38,6 @@ def make_store(tmp: Path, lengths: Mapping[str, Sequence[int]], *, masks: Mappin
 
 def rewards_manifest(horizon: int = 500) -> dict[str, dict]:
     return {**REWARDS_MANIFEST, "semi-sparse": {"horizon": horizon, "base": "dense"}}
-
-
-def semi_sparse(dense: np.ndarray, success: np.ndarray, horizon: int = 500) -> np.ndarray:
-    out = dense.astype(np.float64).copy()
-    hits = np.flatnonzero(success)
-    if hits.size:
-        t = int(hits[0])
-        out[t] += max(horizon - (t + 1), 0)
-        out[t + 1:] = 0.0
-    return out
 
 
 def add_rewards(store_path: Path, dense: Mapping[int, Sequence[float] | float] | None = None,
@@ -79,7 +70,7 @@ def _columns_for(ids: np.ndarray, dense: Mapping, success_step: Mapping, horizon
         succ = np.arange(n) >= (hit - 1) if hit is not None else np.zeros(n, bool)
         d_all.append(d)
         s_all.append(succ)
-        ss_all.append(semi_sparse(d, succ, horizon))
+        ss_all.append(semi_sparse_from(d, succ, horizon))  # relabel's own definition
     success = np.concatenate(s_all)
     return {
         S.reward_column("dense"): pa.array(np.concatenate(d_all)),
