@@ -50,7 +50,14 @@ def _error(exc: Exception) -> None:
 @contextlib.contextmanager
 def _progress(enabled: bool = True) -> Iterator[Callable[[str, int, int], None]]:
     """A rich progress bar keyed by description; the callback is (description, done, total)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     if not enabled or not err.is_terminal:
         yield lambda desc, done, total: None
@@ -178,7 +185,8 @@ def relabel(
     horizon: Annotated[int, typer.Option(help="Semi-sparse H: the success bonus is max(H - t* - 1, 0).")] = 500,
     base: Annotated[str, typer.Option(help="Semi-sparse base reward: dense, sparse or zero.")] = "dense",
     workers: Annotated[int, typer.Option(help="Worker processes, one env each.")] = 1,
-    engine: Annotated[str, typer.Option(help="local (process pool).")] = "local",
+    engine: Annotated[str, typer.Option(help="local (process pool) or ray (a Ray cluster; needs the ray extra).")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address for --engine ray (default: RAY_ADDRESS, else a local Ray).")] = None,
     strict: Annotated[float | None, typer.Option(
         help="Fail if any episode's recomputed obs deviate from the recorded ones by more than this.")] = None,
     fidelity: Annotated[bool, typer.Option(help="Compare recomputed obs with the recorded ones.")] = True,
@@ -190,7 +198,7 @@ def relabel(
 
     def go():
         config = pipeline.RelabelConfig(
-            store, pipeline.parse_rewards(reward), RewardParams(horizon, base), workers, engine,
+            store, pipeline.parse_rewards(reward), RewardParams(horizon, base), workers, engine, address,
             strict=strict, fidelity=fidelity,
         )
         with _progress(not as_json) as progress:
@@ -375,15 +383,15 @@ def _run_progress(enabled: bool = True) -> Iterator[Callable[..., None]]:
 
 
 def _results_table(title: str, rows: list[Any]) -> Table:
-    cols = ["run", "model", "K", "head", "data", "episodes", "steps trained", "success", "95% CI", "return",
-            "target"]
+    cols = ["run", "model", "data", "episodes", "success", "95% CI", "return"]
     body = []
     for r in rows:
+        model = f"{r.model} K={r.context} {r.head}" if r.model == "dt" else f"{r.model} {r.head}"
         ci = "-" if r.success_ci95 is None else f"{100 * r.success_ci95[0]:.0f}–{100 * r.success_ci95[1]:.0f}%"
-        ret = "-" if r.return_mean is None else f"{r.return_mean:.1f} ± {r.return_std:.1f}"
+        digits = 1 if r.return_mean is not None and abs(r.return_mean) < 100 else 0
+        ret = "-" if r.return_mean is None else f"{r.return_mean:.{digits}f} ± {r.return_std:.{digits}f}"
         success = "-" if r.success_rate is None else f"{_pct(r.success_rate)} ({r.successes}/{r.eval_episodes})"
-        target = "-" if r.target_return is None else f"{r.target_return:.1f}"
-        body.append([r.run, r.model, r.context, r.head, r.data, r.episodes, r.train_steps, success, ci, ret, target])
+        body.append([r.run, model, r.data, r.episodes, success, ci, ret])
     return _table(title, cols, body)
 
 
@@ -408,9 +416,9 @@ def train(
     task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
     store: Annotated[Path | None, typer.Option(help="Store for HDF5 inputs (default RUN_DIR/store); reused if there.")] = None,
     obs_keys: Annotated[str | None, typer.Option(help="Comma-separated obs keys forming the state (default robomimic low-dim).")] = None,
-    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 2000,
+    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 3000,
     batch_size: Annotated[int, typer.Option(help="Windows per batch.")] = 64,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (after a linear warm-up).")] = 1e-4,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (after a 100-step linear warm-up).")] = 5e-4,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:1, ...")] = "auto",
     eval_episodes: Annotated[int, typer.Option(help="Evaluation episodes after training (0: none).")] = 50,
@@ -454,6 +462,8 @@ def evaluate(
     horizon: Annotated[int | None, typer.Option(help="Steps per episode (default: the training sources', PH 400, MH 500, MG 400).")] = None,
     seed: Annotated[int, typer.Option(help="First env seed.")] = 0,
     record: Annotated[bool, typer.Option(help="Record the rollouts as a store in RUN_DIR/rollouts.")] = True,
+    engine: Annotated[str, typer.Option(help="local (process pool) or ray (rollouts on a Ray cluster).")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address for --engine ray (default: RAY_ADDRESS, else a local Ray).")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Play the run's policy in robosuite: success rate with a 95% Wilson interval, returns, recorded rollouts."""
@@ -462,7 +472,7 @@ def evaluate(
 
     def go():
         config = pipeline.EvaluateConfig(run_dir, episodes=episodes, target_return=target_return, workers=workers,
-                                         horizon=horizon, seed=seed, record=record)
+                                         horizon=horizon, seed=seed, record=record, engine=engine, address=address)
         with _run_progress(not as_json) as progress:
             return pipeline.run(config, progress)
 
@@ -470,7 +480,8 @@ def evaluate(
     if as_json:
         _print_json(result.to_dict())
         return
-    out.print(_results_table(f"evaluated {run_dir} (horizon {result.horizon}, {result.seconds:.0f} s)",
+    out.print(_results_table(f"evaluated {run_dir} (horizon {result.horizon}, target return "
+                             f"{result.target_return:.1f}, {result.seconds:.0f} s)",
                              [_call(lambda: compare_pipeline.run_row(run_dir))]))
     if result.rollouts is not None:
         out.print(f"rollouts: {result.rollouts}")
@@ -489,6 +500,63 @@ def compare(
         _print_json(result.to_dict())
         return
     out.print(_results_table("runs", result.rows))
+
+
+# --- inspect ------------------------------------------------------------------------------------------------
+
+
+@app.command()
+def inspect(
+    path: Annotated[Path, typer.Argument(help="A store folder, or a run folder made by `dtdata train`.")],
+    episode: Annotated[list[int] | None, typer.Option(
+        "--episode", help="Episode id to show, repeatable (all named are shown).")] = None,
+    where: Annotated[str | None, typer.Option(
+        help="Condition over episode columns, e.g. 'source == \"mg\" and not success', 'percentile.dense >= 90'.")] = None,
+    max_episodes: Annotated[int, typer.Option(
+        help="Most episodes shown without --episode: spread over the percentiles within each source.")] = 20,
+    task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
+    color_by: Annotated[str | None, typer.Option(
+        help="Reward whose percentile colours the episodes red → green (default: semi-sparse when ranked).")] = None,
+    render: Annotated[bool, typer.Option(
+        help="Scene images replayed from the recorded states (CPU: ~50 ms a frame, ~1 s an episode to load).")] = False,
+    render_every: Annotated[int, typer.Option(help="Render every K-th step.")] = 1,
+    image_size: Annotated[int, typer.Option(help="Rendered image width and height, pixels.")] = 128,
+    camera: Annotated[str, typer.Option(help="robosuite camera to render.")] = "agentview",
+    save: Annotated[Path | None, typer.Option(
+        help="Write the recording to this .rrd file (default where no display exists: PATH/inspect.rrd).")] = None,
+    serve: Annotated[bool, typer.Option("--serve", help="Serve the web viewer on --port and wait.")] = False,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Spawn the native rerun viewer.")] = False,
+    port: Annotated[int, typer.Option(help="Web viewer port for --serve.")] = 9090,
+    as_json: JsonOpt = False,
+) -> None:
+    """Show episodes side by side in rerun (rewards, returns-to-go, actions, paths, renders), or a run's curves."""
+    from dtdata.pipelines import inspect as pipeline
+
+    def go():
+        config = pipeline.InspectConfig(
+            path, episodes=tuple(episode or ()), where=where, max_episodes=max_episodes, task=task,
+            color_by=color_by, render=render, render_every=render_every, image_size=image_size, camera=camera,
+            save=save, serve=serve, spawn=spawn, port=port,
+        )
+        with _progress(not as_json) as progress:
+            return pipeline.run(config, progress)
+
+    result = _call(go)
+    if result.note:
+        sys.stderr.write(f"note: {result.note}\n")
+    if as_json:
+        _print_json(result.to_dict())
+    else:
+        rendered = f", {result.frames} frames rendered in {result.render_seconds:.1f} s" if result.frames else ""
+        opened = {"save": f"wrote {result.target}; open it with `rerun {result.target}`",
+                  "spawn": f"sent to the {result.target}", "serve": f"serving at {result.target} (Ctrl-C stops)"}
+        for line in (f"{result.chosen}; {result.entities} entities, {result.steps} steps logged in "
+                     f"{result.log_seconds:.2f} s{rendered}", opened[result.sink]):
+            out.print(line, soft_wrap=True, markup=False, highlight=False)  # paths and commands stay copyable
+    if result.sink == "serve":
+        from dtdata.viz.sink import serve_until_interrupted
+
+        serve_until_interrupted()
 
 
 def main() -> None:

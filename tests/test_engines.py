@@ -8,6 +8,7 @@ import operator
 import os
 import shutil
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,15 +40,27 @@ def _raise(kind: str, item: int) -> int:
 
 
 def _replay_or_die(*args):
-    """replay_in_worker, except that the process exits at once on episode `die-at`, the first time only."""
+    """replay_in_worker, except that the process exits on episode `die-at`, the first time only, once the
+    episodes before it have been replayed (so that which shards finished does not depend on timing)."""
     ep, root = args[-1][1], Path(os.environ[DIE_DIR])
     with open(root / "calls", "a") as f:
         f.write(f"{ep.episode}\n")
     at = root / "die-at"
     if at.exists() and ep.episode == int(at.read_text()) and not (root / "died").exists():
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(_lines(root / "done")) < ep.episode:
+            time.sleep(0.05)
+        time.sleep(1.0)  # let the finished results reach the driver
         (root / "died").touch()
         os._exit(1)
-    return replay_in_worker(*args)
+    out = replay_in_worker(*args)
+    with open(root / "done", "a") as f:
+        f.write(f"{ep.episode}\n")
+    return out
+
+
+def _lines(path: Path) -> list[str]:
+    return path.read_text().split() if path.exists() else []
 
 
 # --- fixtures -------------------------------------------------------------------------------------------------
@@ -174,13 +187,14 @@ def test_ray_relabels_like_the_local_engine(ray_instance, generated_store, refer
 
 @pytest.mark.parametrize("engine", ["local", "ray"])
 def test_worker_killed_mid_run_then_rerun_resumes(engine, request, die_dir, two_files, tmp_path, monkeypatch):
-    """The process replaying episode 4 (the MH file's first) exits: the PH file's shards are kept, and the
-    re-run replays the MH file only, to the same store."""
+    """The process replaying episode 4 exits. Shards finished before that are kept (work in flight when the
+    pool broke is lost with it), and the re-run replays exactly the episodes of the unfinished shards, to the
+    same store."""
     import dtdata.sim.replay as replay
 
     if engine == "ray":
         request.getfixturevalue("ray_instance")
-    for name in ("calls", "died"):
+    for name in ("calls", "died", "done"):
         (die_dir / name).unlink(missing_ok=True)
     (die_dir / "die-at").write_text("4")
     monkeypatch.setattr(replay, "replay_in_worker", _replay_or_die)
@@ -190,16 +204,18 @@ def test_worker_killed_mid_run_then_rerun_resumes(engine, request, die_dir, two_
     with pytest.raises(SimulationError) as exc:
         run(config)
     assert isinstance(exc.value.__cause__, EngineError)
-    assert str(exc.value).startswith("lift_mh.hdf5: a ")  # the file whose work was lost
+    assert str(exc.value).split(": ")[0] in ("lift_ph.hdf5", "lift_mh.hdf5")  # the file being collected
     assert str(exc.value).endswith("re-run the command to finish: completed shards are kept")
     assert (die_dir / "died").exists()
     assert {k: v for k, v in snapshot(store).items() if not k.startswith(".shards-")} == before
-    assert len(list(store.glob(".shards-relabel-*/*.parquet"))) == 2  # PH: episodes 0-1 and 2-3
+    kept = sorted(store.glob(".shards-relabel-*/*.parquet"))
+    assert len(kept) == 2  # shards (0, 1) and (2, 3) finished; episode 4's shard never did
+    left = list(range(4, 10))
 
     (die_dir / "calls").unlink()
     result = run(config)
-    assert result.tasks[0].resumed_shards == 2
-    assert sorted(map(int, (die_dir / "calls").read_text().split())) == [4, 5, 6, 7, 8, 9]
+    assert result.tasks[0].resumed_shards == len(kept)
+    assert sorted(map(int, (die_dir / "calls").read_text().split())) == left
     assert _contents(store) == _contents(two_files[1])
     assert not list(store.glob(".shards-*"))
 

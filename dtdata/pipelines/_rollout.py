@@ -1,0 +1,193 @@
+"""Policy rollouts in robosuite, the per-worker part of `dtdata evaluate`.
+
+`rollout_seeds(spec, seeds)` (module level, so process pools can run it) plays one episode per seed, all of
+them side by side: one env per episode, one `policy.act` per step for every env still running. The worker
+keeps its policy and envs between calls.
+
+Episodes are set up the way `dtdata generate` records them: the env's generator is reseeded in place (it
+reaches every sampler holding it), the hard reset builds the episode's model, and the episode then runs on
+the model compiled from that model's XML, so replaying the recorded states reproduces the rollout. Every
+signal is read on a forwarded state, as relabelling reads it: success via `_check_success()`, the dense
+reward via `reward()` with reward shaping on. The reward the policy is conditioned on is the registry's,
+computed online from the signals so far; the return-to-go drops by each reward received.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dtdata import rewards as R
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """Everything a worker needs to play episodes of one trained policy."""
+
+    checkpoint: str
+    env_args: dict[str, Any]
+    obs_keys: tuple[str, ...]
+    reward: str
+    reward_params: R.RewardParams
+    horizon: int
+    target_return: float
+    device: str = "cpu"
+
+
+@dataclass
+class EpisodeRollout:
+    """One played episode; arrays are [L, ...] over its steps t = 0..L-1."""
+
+    seed: int
+    target_return: float
+    model_xml: str = ""
+    states: list[np.ndarray] = field(default_factory=list)  # [1+nq+nv] float64, the state before actions[t]
+    obs: list[dict[str, np.ndarray]] = field(default_factory=list)  # robomimic low-dim obs of states[t]
+    actions: list[np.ndarray] = field(default_factory=list)  # [A] float64 in [-1, 1]
+    success: list[bool] = field(default_factory=list)  # task succeeded at s_{t+1}
+    dense: list[float] = field(default_factory=list)  # shaped reward at s_{t+1}
+    reward: list[float] = field(default_factory=list)  # the trained reward received for transition t
+    rtg: list[float] = field(default_factory=list)  # R̂_t the policy was given (unscaled)
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+    @property
+    def succeeded(self) -> bool:
+        return any(self.success)
+
+    @property
+    def success_step(self) -> int | None:
+        """1-based step of the first success, as the store's `success_step`; None if never."""
+        return self.success.index(True) + 1 if self.succeeded else None
+
+    @property
+    def ret(self) -> float:
+        return float(np.sum(self.reward, dtype=np.float64))
+
+    def signals(self) -> dict[str, np.ndarray]:
+        return {R.SIGNAL_SUCCESS: np.asarray(self.success, bool), R.SIGNAL_DENSE: np.asarray(self.dense, np.float64)}
+
+    def row(self) -> dict[str, Any]:
+        return {"seed": self.seed, "success": self.succeeded, "success_step": self.success_step,
+                "length": self.length, "return": self.ret, "target_return": self.target_return}
+
+
+_WORKER: dict[str, Any] = {}  # "policy" -> (key, policy, meta); "envs" -> (key, [env, ...])
+
+
+def rollout_seeds(spec: RolloutSpec, seeds: list[int]) -> list[EpisodeRollout]:
+    """Play one episode per seed with the spec's policy, all at once; episodes end at success or the horizon."""
+    import torch
+
+    from dtdata.learn.model import INPUT_KEYS
+    from dtdata.learn.windows import RolloutContext
+
+    if os.environ.get("OMP_NUM_THREADS") == "1":  # a pool worker: one core each
+        torch.set_num_threads(1)
+    policy, meta = _policy(spec.checkpoint, spec.device)
+    cfg = meta.model_config
+    n = len(seeds)
+    envs = _envs(spec.env_args, n)
+    episodes = [EpisodeRollout(seed=int(s), target_return=float(spec.target_return)) for s in seeds]
+    obs = [_begin(env, ep) for env, ep in zip(envs, episodes, strict=True)]
+    reward_def = R.get(spec.reward)
+    ctx = RolloutContext(n, cfg.context, cfg.act_dim, meta.normalizer, meta.rtg_scale)
+    ctx.reset(np.arange(n), spec.target_return)
+    live = np.ones(n, dtype=bool)
+    width = sum(int(np.asarray(obs[0][k]).size) for k in spec.obs_keys)
+    while live.any():
+        states = np.stack([_state_vector(o, spec.obs_keys) if o is not None else np.zeros(width) for o in obs])
+        window = ctx.observe(states)  # [n, K, ...]: the windows of every env, built as in training
+        idx = np.flatnonzero(live)
+        batch = {k: torch.from_numpy(getattr(window, k)[idx]).to(spec.device) for k in INPUT_KEYS}
+        chosen = policy.act(**batch).cpu().numpy()  # [len(idx), A]
+        actions = np.zeros((n, cfg.act_dim), np.float32)
+        received = np.zeros(n, np.float64)
+        for j, i in enumerate(idx):
+            ep = episodes[i]
+            ep.rtg.append(float(window.rtg[i, -1, 0]) / meta.rtg_scale)
+            ep.obs.append(obs[i])
+            actions[i] = chosen[j]
+            obs[i] = _step(envs[i], ep, chosen[j].astype(np.float64))
+            # the registry's rewards are causal: r_t is the last entry of the reward of the episode so far
+            received[i] = reward_def.compute(ep.signals(), spec.reward_params)[-1]
+            ep.reward.append(float(received[i]))
+            if ep.success[-1] or ep.length >= spec.horizon:
+                live[i], obs[i] = False, None
+        ctx.record(actions, received)
+    log.info("played seeds %s: %d of %d succeeded", seeds, sum(e.succeeded for e in episodes), n)
+    return episodes
+
+
+def _state_vector(obs: dict[str, np.ndarray], keys: tuple[str, ...]) -> np.ndarray:
+    """The policy's state: the chosen obs keys side by side, as the training data concatenates them."""
+    return np.concatenate([np.asarray(obs[k], np.float64).ravel() for k in keys])
+
+
+def _begin(env: Any, ep: EpisodeRollout) -> dict[str, np.ndarray]:
+    """Reset `env` for the episode's seed and put it on the model compiled from the recorded XML."""
+    from dtdata.sim import env as E
+
+    env.rng.bit_generator.state = np.random.default_rng(ep.seed).bit_generator.state
+    env.reset()
+    ep.model_xml = env.sim.model.get_xml()
+    start = E.get_state(env)
+    E.restore_model(env, ep.model_xml, cache=False)
+    E.set_state(env, start)
+    E.refresh_controllers(env)
+    return E.observe(env)
+
+
+def _step(env: Any, ep: EpisodeRollout, action: np.ndarray) -> dict[str, np.ndarray]:
+    """Record the state, step the action, read the signals and the next observation on the forwarded state."""
+    from dtdata.sim import env as E
+
+    ep.states.append(E.get_state(env))
+    ep.actions.append(action)
+    env.step(action)
+    env.sim.forward()  # step() ends on a physics step: bring derived quantities up to the new state
+    ep.success.append(bool(env._check_success()))
+    shaping = env.reward_shaping
+    env.reward_shaping = True
+    try:
+        ep.dense.append(float(env.reward(None)))
+    finally:
+        env.reward_shaping = shaping
+    return E.observe(env)
+
+
+def _policy(checkpoint: str, device: str) -> tuple[Any, Any]:
+    from dtdata.learn.trainer import load_policy
+
+    key = f"{checkpoint}:{os.stat(checkpoint).st_mtime_ns}:{device}"
+    cached = _WORKER.get("policy")
+    if cached is None or cached[0] != key:
+        policy, meta = load_policy(checkpoint, device=device)
+        _WORKER["policy"] = cached = (key, policy, meta)
+    return cached[1], cached[2]
+
+
+def _envs(env_args: dict[str, Any], n: int) -> list[Any]:
+    """n envs of `env_args` with reward shaping on, kept between calls."""
+    import json
+
+    from dtdata.sim import env as E
+
+    key = json.dumps(env_args, sort_keys=True, default=str)
+    cached = _WORKER.get("envs")
+    if cached is None or cached[0] != key:
+        for env in cached[1] if cached else []:
+            env.close()
+        _WORKER["envs"] = cached = (key, [])
+    envs = cached[1]
+    while len(envs) < n:
+        envs.append(E.make_env(env_args, reward_shaping=True, seed=len(envs)))
+    return envs[:n]

@@ -1,0 +1,113 @@
+"""The data stages of the one-shot `dtdata train`: each decides whether its work is already done, and runs the
+pipeline of its verb (convert, relabel, quality, select) when it is not."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from dtdata import quality as Q
+from dtdata import schemas as S
+from dtdata.io.store import Store
+
+log = logging.getLogger(__name__)
+
+
+def store_stage(config: Any, stages: Any, progress: Any) -> tuple[Path, tuple[str, ...] | None]:
+    """The store to train from, converting the HDF5 inputs not yet in it; and the file names to train on."""
+    from dtdata.errors import ConfigError
+    from dtdata.pipelines import convert
+    from dtdata.pipelines.train import STORE_DIR, require_inputs
+
+    require_inputs(config)
+    if config.inputs[0].is_dir():
+        if config.store is not None and Path(config.store).resolve() != config.inputs[0].resolve():
+            raise ConfigError("--store names a second store; give the store to train from as the input")
+        with stages.stage("convert") as note:
+            note.update(status="reused", detail="training from a store")
+        return config.inputs[0], None
+    store_path = Path(config.store) if config.store is not None else config.out / STORE_DIR
+    with stages.stage("convert") as note:
+        have = _converted_files(store_path)
+        todo = [p for p in config.inputs if have.get(p.name) != p.stat().st_size]
+        if todo:
+            convert.run(convert.ConvertConfig(tuple(todo), store_path), _bar(progress))
+            note["detail"] = ", ".join(p.name for p in todo)
+        else:
+            note.update(status="reused", detail=f"{len(config.inputs)} files already in {store_path}")
+    return store_path, tuple(p.name for p in config.inputs)
+
+
+def _converted_files(store_path: Path) -> dict[str, int]:
+    """name -> size in bytes of every file converted into the store (empty if there is no store yet)."""
+    if not (store_path / S.MANIFEST).exists():
+        return {}
+    store = Store.open(store_path)
+    return {f["name"]: f["bytes"] for t in store.tasks for f in store.files(t)}
+
+
+def relabel_stage(config: Any, store: Store, task: str, stages: Any, progress: Any) -> Store:
+    """Relabel when the training reward is missing: every reward if none is there yet, else only this one."""
+    from dtdata import rewards as R
+    from dtdata.pipelines import relabel
+
+    tm = store.task(task)
+    with stages.stage("relabel") as note:
+        if config.reward in tm["rewards"] and S.reward_column(config.reward) in store.steps_schema(task).names:
+            definition = tm["rewards"][config.reward]
+            params = ", ".join(f"{k} {definition[k]}" for k in ("horizon", "base") if k in definition)
+            note.update(status="reused", detail=f"{config.reward} ({params})" if params else config.reward)
+            return store
+        names = tuple(R.REWARDS) if not tm["rewards"] else (config.reward,)
+        relabel.run(relabel.RelabelConfig(store.path, rewards=names, workers=config.workers, tasks=(task,)),
+                    _bar(progress))
+        note["detail"] = ", ".join(names)
+    return Store.open(store.path)
+
+
+def quality_stage(config: Any, store: Store, task: str, stages: Any) -> Store:
+    """Returns, success and percentiles of every relabelled reward whose columns are missing or stale."""
+    from dtdata.pipelines import quality
+
+    tm = store.task(task)
+    columns = store.episodes(task).columns
+    with stages.stage("quality") as note:
+        if quality.is_current(tm, columns, config.reward):
+            note.update(status="reused", detail=f"{S.return_column(config.reward)} is current")
+            return store
+        stale = tuple(r for r in tm["rewards"] if not quality.is_current(tm, columns, r))
+        quality.run(quality.QualityConfig(store.path, rewards=stale, task=task))
+        note["detail"] = ", ".join(stale)
+    return Store.open(store.path)
+
+
+def selection_name(config: Any) -> str:
+    """`top10`, `top10-steps`, and with --sources `top10-ph-mh`: a name per distinct selection rule."""
+    name = Q.default_selection_name(config.top, config.top_by)
+    return name + ("-" + "-".join(config.sources) if config.sources else "")
+
+
+def select_stage(config: Any, store: Store, task: str, stages: Any) -> tuple[str | None, Store]:
+    """With --top, the top-X selection (made unless one with the same definition exists); else --select."""
+    from dtdata.pipelines import select
+
+    if config.top is None:
+        return config.select, store
+    name = selection_name(config)
+    with stages.stage("select") as note:
+        have = store.task(task).get("selections", {}).get(name)
+        want = {"top": config.top, "by": config.top_by, "reward": config.reward,
+                "sources": list(config.sources) if config.sources is not None else None}
+        if have is not None and all(have.get(k) == v for k, v in want.items()):
+            note.update(status="reused", detail=f"{name}: {have.get('episodes')} episodes")
+            return name, store
+        result = select.run(select.SelectConfig(store.path, top=config.top, by=config.top_by, reward=config.reward,
+                                                name=name, sources=config.sources, task=task))
+        note["detail"] = f"{name}: {sum(t.episodes for t in result.tasks)} episodes"
+    return name, Store.open(store.path)
+
+
+def _bar(progress: Any) -> Any:
+    """Other pipelines report (description, done, total)."""
+    return None if progress is None else (lambda desc, done, total: progress(desc, done, total))

@@ -1,0 +1,322 @@
+"""`dtdata evaluate`: play a run's policy in robosuite, write `eval.json` and record the rollouts as a store.
+
+N seeded episodes (seed S+i for episode i) are split into chunks played over `--workers` processes, each
+chunk's envs stepped together with one batched policy call per step (`_rollout`). The env comes from the
+env_args the run trained on (its first source's), with reward shaping on; the horizon is the training
+sources' longest (PH 400, MH 500, MG 400) unless given; the target return is the checkpoint's p95 of the
+training returns unless given.
+
+Outputs, each staged and renamed into place: `eval.json` (success rate with a 95% Wilson interval, return
+mean/std, one row per episode) and `rollouts/`, a dtdata store with source `eval`: the episodes are written
+as a robomimic file and converted as any file is (obs, actions, states, model XML, the return-to-go the
+policy saw as an `rtg` column), then given the relabelled columns computed online (`reward.<r>` for every
+registry reward, `success`) and the quality columns, so they can be inspected and relabelled like data.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import shutil
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dtdata import rewards as R
+from dtdata.errors import ConfigError, InputError
+from dtdata.io.store import write_json_atomic
+
+log = logging.getLogger(__name__)
+
+RUN_FILE = "run.json"
+EVAL_FILE = "eval.json"
+ROLLOUTS_DIR = "rollouts"
+EVAL_SOURCE = "eval"
+Z95 = 1.959963984540054  # standard normal quantile of 0.975
+
+Progress = Callable[..., None]  # (description, done, total)
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    run_dir: Path
+    episodes: int = 50
+    target_return: str | float = "p95"  # a statistic of the training returns (p50, p90, p95, max, mean) or a number
+    workers: int = 1
+    horizon: int | None = None  # None: the longest horizon of the training sources
+    seed: int = 0  # episode i is played with env seed seed + i
+    envs_per_worker: int = 10  # envs stepped together in one chunk
+    device: str = "cpu"
+    record: bool = True  # write the rollouts store
+    engine: str = "local"  # where the chunks are played: local processes or Ray (dtdata.engines)
+    address: str | None = None  # the Ray cluster, for engine "ray"
+
+    def __post_init__(self) -> None:
+        from dtdata.engines import ENGINES
+
+        if self.engine not in ENGINES:
+            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        object.__setattr__(self, "run_dir", Path(self.run_dir))
+        object.__setattr__(self, "target_return", parse_target_return(self.target_return))
+        for name in ("episodes", "workers", "envs_per_worker"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
+            raise ConfigError(f"--horizon must be an integer >= 1, got {self.horizon!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"--seed must be an integer >= 0, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class EvaluateResult:
+    run_dir: Path
+    eval_path: Path
+    rollouts: Path | None
+    episodes: int
+    successes: int
+    success_rate: float
+    success_ci95: tuple[float, float]
+    return_mean: float
+    return_std: float
+    length_mean: float
+    target_return: float
+    horizon: int
+    seconds: float
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.update(run_dir=str(self.run_dir), eval_path=str(self.eval_path),
+                 rollouts=None if self.rollouts is None else str(self.rollouts))
+        return d
+
+
+def parse_target_return(value: str | float) -> str | float:
+    """`p95` (or another statistic name) stays a name; anything numeric becomes a float."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        number = float(value)
+    else:
+        text = str(value).strip()
+        try:
+            number = float(text)
+        except ValueError:
+            if text[:1].isalpha():
+                return text
+            raise ConfigError(f"--target-return must be p95, another statistic name or a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise ConfigError(f"--target-return must be finite, got {value!r}")
+    return number
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% for the default z)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def read_run(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / RUN_FILE
+    if not path.is_file():
+        raise InputError(f"not a run folder (no {RUN_FILE}; make one with `dtdata train`)", file=run_dir)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"is not valid JSON ({exc})", file=path) from None
+
+
+def resolve_target(spec: str | float, stats: dict[str, float]) -> float:
+    if isinstance(spec, float):
+        return spec
+    if spec not in stats:
+        raise ConfigError(f"--target-return {spec!r} is not a statistic of the training returns "
+                          f"({', '.join(stats)}) nor a number")
+    return float(stats[spec])
+
+
+def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateResult:
+    from dtdata.learn.trainer import load_policy
+    from dtdata.pipelines._data import horizon_for
+    from dtdata.pipelines._rollout import RolloutSpec
+
+    t0 = time.perf_counter()
+    run_info = read_run(config.run_dir)
+    checkpoint = config.run_dir / run_info["checkpoint"]
+    if not checkpoint.is_file():
+        raise InputError("checkpoint is missing; train the run first", file=checkpoint)
+    _, meta = load_policy(checkpoint)
+    data = run_info["data"]
+    spec = RolloutSpec(
+        checkpoint=str(checkpoint.resolve()),
+        env_args=run_info["env_args"],
+        obs_keys=tuple(data["obs_keys"]),
+        reward=data["reward"],
+        reward_params=reward_params(data["reward_definition"]),
+        horizon=config.horizon or horizon_for(list(data["by_source"])),
+        target_return=resolve_target(config.target_return, meta.target_return),
+        device=config.device,
+    )
+    rollouts = _play(spec, config, progress)
+    rollouts_path = None
+    if config.record:
+        if progress:
+            progress("record rollouts", 0, 1)
+        rollouts_path = write_rollouts(config.run_dir, data["task"], spec, rollouts)
+        if progress:
+            progress("record rollouts", 1, 1)
+    result = summarise(config, spec, rollouts, rollouts_path, time.perf_counter() - t0)
+    write_json_atomic(result.eval_path, _eval_json(result, config, run_info))
+    return result
+
+
+def reward_params(definition: dict[str, Any]) -> R.RewardParams:
+    """The parameters a relabelled reward was computed with, from its manifest definition."""
+    return R.RewardParams(horizon=int(definition.get("horizon", R.DEFAULT_HORIZON)),
+                          base=str(definition.get("base", R.DEFAULT_BASE)))
+
+
+def _play(spec: Any, config: EvaluateConfig, progress: Progress | None) -> list[Any]:
+    from dtdata.engines import get_engine
+    from dtdata.pipelines._rollout import rollout_seeds
+
+    seeds = [config.seed + i for i in range(config.episodes)]
+    size = max(1, min(config.envs_per_worker, math.ceil(len(seeds) / config.workers)))
+    chunks = [seeds[i : i + size] for i in range(0, len(seeds), size)]
+    engine = get_engine(config.engine, workers=min(config.workers, len(chunks)), address=config.address)
+    out: list[Any] = []
+    if progress:
+        progress("evaluate", 0, len(seeds))
+    for played in engine.map(rollout_seeds, chunks, args=(spec,)):
+        out.extend(played)
+        if progress:
+            progress("evaluate", len(out), len(seeds))
+    return out
+
+
+def summarise(config: EvaluateConfig, spec: Any, rollouts: list[Any], rollouts_path: Path | None,
+              seconds: float) -> EvaluateResult:
+    rows = [r.row() for r in rollouts]
+    returns = np.array([r["return"] for r in rows], dtype=np.float64)
+    wins = sum(r["success"] for r in rows)
+    n = len(rows)
+    return EvaluateResult(
+        run_dir=config.run_dir, eval_path=config.run_dir / EVAL_FILE, rollouts=rollouts_path, episodes=n,
+        successes=wins, success_rate=wins / n, success_ci95=wilson_interval(wins, n),
+        return_mean=float(returns.mean()), return_std=float(returns.std()),
+        length_mean=float(np.mean([r["length"] for r in rows])), target_return=spec.target_return,
+        horizon=spec.horizon, seconds=seconds, rows=rows,
+    )
+
+
+def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: dict[str, Any]) -> dict[str, Any]:
+    d = result.to_dict()
+    d.pop("run_dir")
+    d.pop("eval_path")
+    d["rollouts"] = ROLLOUTS_DIR if result.rollouts is not None else None
+    successes = [r["success_step"] for r in result.rows if r["success"]]
+    return {
+        "run": run_info.get("name"),
+        "model": run_info.get("model"),
+        "reward": run_info["data"]["reward"],
+        "target_return_spec": config.target_return,
+        "seed": config.seed,
+        "workers": config.workers,
+        "success_step_mean": float(np.mean(successes)) if successes else None,
+        "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **d,
+    }
+
+
+def write_rollouts(run_dir: Path, task: str, spec: Any, rollouts: list[Any]) -> Path:
+    """The rollouts as a store at RUN_DIR/rollouts, replacing an older one only once the new one is complete."""
+    from dtdata.pipelines import quality as quality_pipeline
+
+    work = run_dir / f".rollouts-{uuid.uuid4().hex[:8]}"
+    final = run_dir / ROLLOUTS_DIR
+    try:
+        work.mkdir(parents=True)
+        h5 = _write_hdf5(work / "rollouts.hdf5", spec, rollouts)
+        store_path = work / "store"
+        _convert_rollouts(h5, store_path, task, spec, rollouts)
+        quality_pipeline.run(quality_pipeline.QualityConfig(store_path, task=task))
+        old = work / "old"
+        if final.exists():
+            final.rename(old)
+        store_path.rename(final)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return final
+
+
+def _write_hdf5(path: Path, spec: Any, rollouts: list[Any]) -> Path:
+    from dtdata.io import robomimic as rm
+
+    names = [f"demo_{i}" for i in range(len(rollouts))]
+    demos = (_demo(name, r) for name, r in zip(names, rollouts, strict=True))
+    env_args = copy.deepcopy(spec.env_args)
+    env_args.setdefault("env_kwargs", {})["reward_shaping"] = True  # as the rollouts were played
+    meta = rm.FileMeta(
+        root_attrs={},
+        data_attrs={"total": np.int64(sum(r.length for r in rollouts)), "env_args": json.dumps(env_args)},
+        masks={
+            "success": rm.make_mask([n for n, r in zip(names, rollouts, strict=True) if r.succeeded]),
+            "failure": rm.make_mask([n for n, r in zip(names, rollouts, strict=True) if not r.succeeded]),
+        },
+        demo_names=names,
+    )
+    return rm.write_file(path, meta, demos)
+
+
+def _demo(name: str, r: Any) -> Any:
+    from dtdata.io.robomimic import Demo
+
+    success = np.asarray(r.success, bool)
+    datasets: dict[str, np.ndarray] = {
+        "actions": np.stack(r.actions).astype(np.float64),
+        "states": np.stack(r.states),
+        "rewards": success.astype(np.float64),  # as robosuite's sparse reward, the way robomimic records it
+        "dones": success.astype(np.int64),
+        "rtg": np.asarray(r.rtg, np.float64),
+    }
+    for key in r.obs[0]:
+        datasets[f"obs/{key}"] = np.stack([o[key] for o in r.obs])
+    ep_meta = json.dumps({"seed": r.seed, "target_return": r.target_return})
+    return Demo(name=name, attrs={"num_samples": np.int64(r.length), "model_file": r.model_xml, "ep_meta": ep_meta},
+                datasets=datasets)
+
+
+def _convert_rollouts(h5: Path, store_path: Path, task: str, spec: Any, rollouts: list[Any]) -> None:
+    """Convert the rollouts file as source `eval` and add the rewards computed online, in one transaction."""
+    import pyarrow as pa
+
+    from dtdata import schemas as S
+    from dtdata.io import robomimic as rm
+    from dtdata.io.store import Store
+    from dtdata.pipelines import convert
+
+    store = Store.open_or_create(store_path)
+    with store.transaction() as txn, rm.RobomimicReader(h5) as reader:
+        # convert.run accepts only the dataset sources (ph, mh, mg); the file conversion itself is the same
+        convert._convert_file(txn, reader, task, EVAL_SOURCE, convert.ConvertConfig((h5,), store_path), None,
+                              time.perf_counter())
+        tm = txn.manifest["tasks"][task]
+        columns: dict[str, Any] = {}
+        for name, definition in R.REWARDS.items():
+            values = [definition.compute(r.signals(), spec.reward_params) for r in rollouts]
+            columns[S.reward_column(name)] = pa.array(np.concatenate(values))
+            tm["rewards"][name] = R.definition(name, spec.reward_params, spec.env_args.get("env_kwargs", {}))
+        columns[S.SUCCESS] = pa.array(np.concatenate([np.asarray(r.success, bool) for r in rollouts]))
+        txn.set_step_columns(tm["files"][0]["part"], columns)
+        txn.commit()
