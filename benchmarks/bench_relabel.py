@@ -2,8 +2,9 @@
 
 The reference does what robomimic's dataset_states_to_obs.py does per demo: a full env.reset(), a reset_to
 with the model XML (reset_from_xml_string + sim.reset) and the first state, then per state set-state +
-forward, full observation extraction, reward and success. dtdata's relabel is measured end to end through
-its pipeline (store reads, model loads, replay, Parquet writes, manifest commit), 1 and 2 workers.
+forward, full observation extraction, reward and success. dtdata is `dtdata relabel` as a user runs it (store
+reads, model loads, replay, Parquet writes, manifest commit), 1 and 2 workers. Every timed run is a fresh
+process, timed from start to exit: imports and env construction count for both sides alike.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import io
 import json
 import pstats
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -34,8 +37,8 @@ def reference_relabel(store_path: Path, task: str = "lift", limit: int | None = 
     steps = store.read_steps(task, ["state", "action"], episodes=ids)
     env_args = json.loads(json.dumps(next(iter(tm["sources"].values()))["env_args"]))
     env_args["env_kwargs"]["reward_shaping"] = True
+    t0 = time.perf_counter()  # from env construction on, as dtdata's end-to-end time is
     env = E.make_env(env_args)
-    t0 = time.perf_counter()
     ep_col = steps["episode"].to_numpy()
     states_all = np.stack(steps["state"].to_numpy(zero_copy_only=False))
     n_states = 0
@@ -58,27 +61,38 @@ def reference_relabel(store_path: Path, task: str = "lift", limit: int | None = 
             "states_per_s": len(states_all) / seconds}
 
 
-def dtdata_relabel(store_path: Path, workdir: Path, workers: int, profile: bool = False) -> dict[str, Any]:
-    from dtdata.pipelines.relabel import RelabelConfig, run
+def _timed(cmd: list[str]) -> tuple[float, str]:
+    """Wall seconds of a fresh process (imports and env construction included), and its stdout."""
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0, done.stdout
 
+
+def dtdata_relabel(store_path: Path, workdir: Path, workers: int) -> dict[str, Any]:
+    """`dtdata relabel --workers N` on a fresh copy of the store, as a user runs it."""
     dst = workdir / f"store-w{workers}"
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(store_path, dst)
-    prof = cProfile.Profile() if profile else None
-    t0 = time.perf_counter()
-    if prof:
-        prof.enable()
-    result = run(RelabelConfig(dst, workers=workers))
-    if prof:
-        prof.disable()
-    seconds = time.perf_counter() - t0
-    t = result.tasks[0]
-    out = {"episodes": t.episodes, "states": t.states, "seconds": seconds, "states_per_s": t.states / seconds}
-    if prof:
-        s = io.StringIO()
-        pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(12)
-        out["profile"] = s.getvalue()
-    return out
+    seconds, stdout = _timed([sys.executable, "-m", "dtdata.cli", "relabel", str(dst), "--workers", str(workers),
+                              "--json"])
+    t = json.loads(stdout)["tasks"][0]
+    return {"episodes": t["episodes"], "states": t["states"], "seconds": seconds, "states_per_s": t["states"] / seconds}
+
+
+def profile_relabel(store_path: Path, workdir: Path) -> str:
+    """Where one worker's time goes: cProfile of the pipeline in this process, top functions by own time."""
+    from dtdata.pipelines.relabel import RelabelConfig, run
+
+    dst = workdir / "store-profile"
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(store_path, dst)
+    prof = cProfile.Profile()
+    prof.enable()
+    run(RelabelConfig(dst))
+    prof.disable()
+    s = io.StringIO()
+    pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(12)
+    return s.getvalue()
 
 
 def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0) -> dict[str, Any]:
@@ -94,23 +108,26 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0) -> dict[str, Any]
     store = workdir / "store"
     shutil.rmtree(store, ignore_errors=True)
     convert(ConvertConfig((files["mg"],), store))
-    ref = reference_relabel(store)
-    one = dtdata_relabel(store, workdir, workers=1, profile=True)
+    seconds, stdout = _timed([sys.executable, "-m", "benchmarks.bench_relabel", "--reference", str(store)])
+    ref = {**json.loads(stdout), "seconds": seconds}
+    ref["states_per_s"] = ref["states"] / seconds
+    one = dtdata_relabel(store, workdir, workers=1)
     two = dtdata_relabel(store, workdir, workers=2)
     return {
         "file": files["mg"].name,
         "reference": ref,
-        "dtdata_1": {k: v for k, v in one.items() if k != "profile"},
+        "dtdata_1": one,
         "dtdata_2": two,
         "speedup_vs_reference": one["states_per_s"] / ref["states_per_s"],
         "scaling_2_vs_1": two["states_per_s"] / one["states_per_s"],
-        "profile": one["profile"],
+        "profile": profile_relabel(store, workdir),
     }
 
 
 if __name__ == "__main__":
-    import sys
-
+    if sys.argv[1:2] == ["--reference"]:  # one fresh process per timed run: see bench_relabel
+        print(json.dumps(reference_relabel(Path(sys.argv[2]))))
+        sys.exit(0)
     res = bench_relabel(Path(sys.argv[1] if len(sys.argv) > 1 else "bench-out/relabel"))
     print(json.dumps({k: v for k, v in res.items() if k != "profile"}, indent=1))
     print(res["profile"])

@@ -21,12 +21,17 @@ ENGINES = ("local", "ray")
 
 @dataclass(frozen=True)
 class LocalEngine:
+    """A process pool on this machine. `inherit` forks the workers from this process, so that they start
+    with what it has already built (imported modules, simulator envs) instead of building it each."""
+
     workers: int = 1
+    inherit: bool = False
 
     def map(self, fn: Callable[..., Any], items: Iterable[Any], args: tuple[Any, ...] = ()) -> Iterator[Any]:
         from dtdata.engines.local import map_ordered
 
-        return map_ordered(fn, items, workers=self.workers, args=args)
+        start = "fork" if self.inherit else "spawn"
+        return map_ordered(fn, items, workers=self.workers, args=args, start_method=start)
 
 
 @dataclass(frozen=True)
@@ -45,14 +50,18 @@ class RayEngine:
 Engine = LocalEngine | RayEngine
 
 
-def get_engine(name: str, *, workers: int = 1, address: str | None = None) -> Engine:
-    """The engine called `name`; a ConfigError for an unknown name, or for ray when it is not installed."""
+def get_engine(name: str, *, workers: int = 1, address: str | None = None, inherit: bool = False) -> Engine:
+    """The engine called `name`; a ConfigError for an unknown name, or for ray when it is not installed.
+
+    `inherit` (local only) forks workers from this process: for work whose state is plain memory (MuJoCo
+    models, numpy), never for torch or rendering contexts.
+    """
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     if name == "local":
         if address is not None:
             raise ConfigError("--address is for --engine ray")
-        return LocalEngine(workers)
+        return LocalEngine(workers, inherit)
     if name == "ray":
         from dtdata.engines.ray import require_ray
 

@@ -30,18 +30,20 @@ def map_ordered(
     workers: int = 1,
     args: tuple[Any, ...] = (),
     window: int | None = None,
+    start_method: str = "spawn",
 ) -> Iterator[R]:
     """fn(*args, item) for each item, yielded in input order.
 
-    workers == 1 runs in this process (no start-up cost, same results). Otherwise a spawned pool, with at
-    most `window` items in flight so that a large store is never all pickled at once.
+    workers == 1 runs in this process (no start-up cost, same results). Otherwise a pool (spawned, or forked
+    from this process), with at most `window` items in flight so that a large store is never all pickled at
+    once.
     """
     if workers <= 1:
         for item in items:
             yield fn(*args, item)
         return
     window = window or 4 * workers
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context(start_method)
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
         pending: deque[Future[R]] = deque()
         try:

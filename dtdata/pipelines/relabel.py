@@ -7,6 +7,7 @@ recomputed.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable, Iterator
@@ -145,7 +146,14 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     # one map over every file: the workers and their envs are built once per task, not once per file
     from dtdata.engines import get_engine
 
-    engine = get_engine(config.engine, workers=config.workers, address=config.address)  # usage errors first
+    engine = get_engine(config.engine, workers=config.workers, address=config.address,  # usage errors first
+                        inherit=config.workers > 1)
+    if config.engine == "local":
+        # build each env once here: workers forked from this process start with it (~3 s saved per worker)
+        from dtdata.sim.replay import prewarm
+
+        for env_args in {json.dumps(tm["sources"][e["source"]]["env_args"], sort_keys=True) for e, _ in todo}:
+            prewarm(task, json.loads(env_args), signals, config.fidelity)
     results = _replay_all(store, task, todo, signals, config, engine)
     for entry, sh in todo:
         try:

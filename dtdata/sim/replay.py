@@ -148,17 +148,17 @@ class Replayer:
 def observe_fidelity(env: Any) -> dict[str, np.ndarray]:
     """Only the observations fidelity compares (end-effector and object), for the current forwarded state.
 
-    Object sensors read other sensors' values from the observation cache (the end-effector pose; PickPlace's
-    relative poses read an inactive gripper-frame pose sensor registered after them), so eef sensors update first and two passes
-    leave every value describing this state: one pass left Can's object-to-eef values off by up to 0.87.
+    Object sensors read other sensors' values from the observation cache: the end-effector pose, and in
+    PickPlace the object pose and an inactive gripper-frame pose, both registered after the sensors that read
+    them. So eef sensors update first and object sensors twice, inactive ones included: one pass in
+    robosuite's order left Can's object-to-eef values off by up to 0.87.
     """
     obs = env._observables
     pf = env.robots[0].robot_model.naming_prefix
     eef = [n for n in obs if n.startswith(pf) and "eef" in n]
     objects = [n for n, o in obs.items() if o.modality == "object"]
-    for _ in range(2):  # inactive sensors too: others read their cached values
-        for name in eef + objects:
-            obs[name].update(timestep=env.model_timestep, obs_cache=env._obs_cache, force=True)
+    for name in eef + objects + objects:  # objects twice: some read sensors registered after them
+        obs[name].update(timestep=env.model_timestep, obs_cache=env._obs_cache, force=True)
     objects = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
     out = {"robot0_eef_pos": np.array(obs[f"{pf}eef_pos"].obs)}
     if objects:
@@ -171,17 +171,25 @@ def observe_fidelity(env: Any) -> dict[str, np.ndarray]:
 _WORKER: dict[str, Replayer] = {}
 
 
+def _worker_key(task: str, env_args: dict[str, Any], signals: frozenset[str], fidelity: bool) -> str:
+    import json
+
+    return json.dumps([task, env_args, sorted(signals), fidelity], sort_keys=True, default=str)
+
+
+def prewarm(task: str, env_args: dict[str, Any], signals: frozenset[str], fidelity: bool) -> None:
+    """Build the Replayer replay_in_worker will use, in this process (forked workers inherit it)."""
+    key = _worker_key(task, env_args, signals, fidelity)
+    if key not in _WORKER:
+        _WORKER[key] = Replayer(env_args, task, signals, fidelity=fidelity)
+
+
 def replay_in_worker(task: str, signals: frozenset[str], fidelity: bool,
                      item: tuple[dict[str, Any], EpisodeInput]) -> EpisodeSignals:
     """One episode, in a worker that keeps one Replayer per env_args (sources of a task may differ)."""
-    import json
-
     env_args, ep = item
-    key = json.dumps([task, env_args, sorted(signals), fidelity], sort_keys=True, default=str)
     try:
-        replayer = _WORKER.get(key)
-        if replayer is None:
-            replayer = _WORKER[key] = Replayer(env_args, task, signals, fidelity=fidelity)
-        return replayer.replay(ep)
+        prewarm(task, env_args, signals, fidelity)
+        return _WORKER[_worker_key(task, env_args, signals, fidelity)].replay(ep)
     except DtdataError as exc:
         raise type(exc)(exc.message, file=exc.file, episode=ep.episode, field=exc.field) from exc
