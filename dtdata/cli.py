@@ -445,6 +445,10 @@ def train(
             return pipeline.run(config, progress)
 
     result = _call(go)
+    from dtdata.learn.distributed import world_from_env  # no torch: reads torchrun's environment
+
+    if not world_from_env().is_main:  # under torchrun, rank 0 reports
+        return
     if as_json:
         _print_json(result.to_dict())
         return

@@ -137,3 +137,24 @@ def test_without_torchrun_it_is_one_process(monkeypatch: pytest.MonkeyPatch) -> 
         assert distributed.is_main() and not torch.distributed.is_initialized()
     monkeypatch.setenv("RANK", "1")
     assert not distributed.is_main()
+
+
+def test_one_shot_train_under_torchrun_prepares_once_and_reports_once(generated, tmp_path: Path) -> None:
+    """`torchrun -m dtdata.cli train FILES`: rank 0 converts, relabels and ranks; rank 1 waits and finds the
+    stages done; both train; one table is printed and the run folder is rank 0's."""
+    import shutil
+    import subprocess
+    import sys
+
+    files = [shutil.copy(generated[s], tmp_path / f"lift_{s}.hdf5") for s in ("ph", "mg")]
+    port = _free_port()
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port),
+           "-m", "dtdata.cli", "train", *map(str, files), "--model", "dt", "--context", "2", "--steps", "4",
+           "--eval-episodes", "0", "--out", str(tmp_path / "run"), "--device", "cpu", "--json"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout)  # exactly one JSON document: rank 1 printed nothing
+    assert result["train"]["steps"] == 4
+    assert {"checkpoint.pt", "metrics.parquet", "run.json", "store"} <= {p.name for p in (tmp_path / "run").iterdir()}
+    manifest = json.loads((tmp_path / "run" / "store" / "dtdata.json").read_text())
+    assert set(manifest["tasks"]["lift"]["rewards"]) == {"dense", "sparse", "semi-sparse"}

@@ -12,6 +12,7 @@ added on the last step), then `eval.json` and `rollouts/` from `dtdata evaluate`
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
 import time
@@ -178,22 +179,27 @@ class _Stages:
 
 
 def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainPipelineResult:
-    from dtdata.pipelines import _stages
+    from dtdata.learn import distributed
+    from dtdata.learn.trainer import resolve_device
 
+    world = distributed.world_from_env()
+    device = distributed.rank_device(resolve_device(config.device), world)
     stages = _Stages()
     run_dir = _check_run_dir(config.out)
-    store_path, files = _stages.store_stage(config, stages, progress)
-    store = Store.open(store_path)
-    task = config.task or store.only_task()
-    store = _stages.relabel_stage(config, store, task, stages, progress)
-    store = _stages.quality_stage(config, store, task, stages)
-    select, store = _stages.select_stage(config, store, task, stages)
-    with stages.stage("load") as note:
-        data = _load(config, store, task, select, files)
-        note["detail"] = f"{data.arrays.n_episodes} episodes, {data.arrays.states.shape[0]} steps"
-    with stages.stage("train") as note:
-        trained, resolved = _train(config, data, run_dir, progress)
-        note["detail"] = f"{trained.steps} steps, loss {trained.final_loss:.4f}, {trained.device}"
+    # Under torchrun only rank 0 prepares the store: the others join the process group first, which waits for
+    # rank 0 to join after its stages, and then find every stage done (each is reused, not redone).
+    follower = world.distributed and not world.is_main
+    with distributed.process_group(device) if follower else contextlib.nullcontext():
+        store, task, select, files = _prepare(config, stages, progress)
+        with distributed.process_group(device) if not follower else contextlib.nullcontext():
+            with stages.stage("load") as note:
+                data = _load(config, store, task, select, files)
+                note["detail"] = f"{data.arrays.n_episodes} episodes, {data.arrays.states.shape[0]} steps"
+            with stages.stage("train") as note:
+                trained, resolved = _train(config, data, run_dir, progress)
+                note["detail"] = f"{trained.steps} steps, loss {trained.final_loss:.4f}, {trained.device}"
+    if follower:  # rank 0 writes the run folder and evaluates
+        return TrainPipelineResult(run_dir, store.path, stages.done, data.summary(), {}, None, select)
     train_info = {"steps": trained.steps, "final_loss": trained.final_loss, "elapsed_s": trained.elapsed_s,
                   "device": trained.device, "n_params": trained.n_params, "target_return": trained.target_return}
     resolved.update(store=str(store.path), task=task, selection=select,
@@ -206,6 +212,19 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
             note["detail"] = f"{evaluation.successes}/{evaluation.episodes} succeeded"
         _write_run(run_dir, config, resolved, data, train_info, stages)
     return TrainPipelineResult(run_dir, store.path, stages.done, data.summary(), train_info, evaluation, select)
+
+
+def _prepare(config: TrainPipelineConfig, stages: _Stages, progress: Progress | None):
+    """convert -> relabel -> quality -> select, each reused when already done."""
+    from dtdata.pipelines import _stages
+
+    store_path, files = _stages.store_stage(config, stages, progress)
+    store = Store.open(store_path)
+    task = config.task or store.only_task()
+    store = _stages.relabel_stage(config, store, task, stages, progress)
+    store = _stages.quality_stage(config, store, task, stages)
+    select, store = _stages.select_stage(config, store, task, stages)
+    return store, task, select, files
 
 
 def _check_run_dir(out: Path) -> Path:
@@ -258,7 +277,11 @@ def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,
     if progress:
         progress("train", 0, steps, "")
     result = train(model_config, train_config, arrays, scale, run_dir, progress=report)
-    _annotate_checkpoint(result.checkpoint_path, data)
+    from dtdata.learn import distributed
+
+    if distributed.is_main():  # the checkpoint is rank 0's
+        _annotate_checkpoint(result.checkpoint_path, data)
+    distributed.barrier()
     resolved = {"model_config": asdict(model_config), "train_config": asdict(train_config), "rtg_scale": scale}
     return result, resolved
 
