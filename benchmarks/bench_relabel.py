@@ -104,7 +104,7 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0) -> dict[str, Any]
 
     workdir.mkdir(parents=True, exist_ok=True)
     data = workdir / "data"
-    files = generate(GenerateConfig(out_dir=data, task="lift", ph=0, mh=0, mg=mg, seed=seed)).files
+    files = generate(GenerateConfig(out_dir=data, task="lift", ph=0, mh=0, mg=mg, seed=seed, workers=2)).files
     store = workdir / "store"
     shutil.rmtree(store, ignore_errors=True)
     convert(ConvertConfig((files["mg"],), store))

@@ -57,7 +57,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     parser.add_argument("--workdir", type=Path, default=Path("bench-out"))
-    parser.add_argument("--mg", type=int, default=120, help="MG episodes for the relabel benchmark")
+    parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
     args = parser.parse_args()
     from benchmarks.bench_learn import bench_sampler, bench_train
     from benchmarks.bench_relabel import bench_relabel

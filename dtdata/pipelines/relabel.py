@@ -7,7 +7,6 @@ recomputed.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable, Iterator
@@ -152,8 +151,11 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
         # build each env once here: workers forked from this process start with it (~3 s saved per worker)
         from dtdata.sim.replay import prewarm
 
-        for env_args in {json.dumps(tm["sources"][e["source"]]["env_args"], sort_keys=True) for e, _ in todo}:
-            prewarm(task, json.loads(env_args), signals, config.fidelity)
+        for entry in {e["source"]: e for e, _ in todo}.values():
+            try:
+                prewarm(task, tm["sources"][entry["source"]]["env_args"], signals, config.fidelity)
+            except DtdataError as exc:
+                raise SimulationError(exc.message, file=entry["name"], field=exc.field) from exc
     results = _replay_all(store, task, todo, signals, config, engine)
     for entry, sh in todo:
         try:

@@ -155,6 +155,10 @@ def _quiet_robosuite() -> None:
     robosuite_log = logging.getLogger("robosuite_logs")
     if not any(isinstance(f, _DropAbsentPartWarnings) for f in robosuite_log.filters):
         robosuite_log.addFilter(_DropAbsentPartWarnings())
+    # robosuite logs every controller-config load at INFO through its own handler; warnings still show, once
+    # (not again through the root logger's handler)
+    robosuite_log.setLevel(logging.WARNING)
+    robosuite_log.propagate = False
 
 
 def make_env(
