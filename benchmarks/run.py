@@ -50,7 +50,37 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "```",
         "\n".join(r["profile"].strip().splitlines()[:22]),
         "```",
+        "",
+        "What is left: per state, MuJoCo's forward pass, robosuite's Python reward and success checks (its",
+        "contact checks rebuild name lists on every call: `correct_naming`) and the fidelity observations take",
+        "about a third each; per episode, the one env.step that produces the unstored final state (~10 ms).",
+        "Model loads are no longer a cost (patched in place, sim/models.py). About 2.5 s of every run is the",
+        "process start and the env build, which also caps the 2-worker gain: the workers are forked after it,",
+        "and the driver shares the two cores with them. `--no-fidelity` skips the observation comparison.",
     ])
+
+
+def _targets(results: dict[str, Any]) -> str:
+    """Each measured ratio beside the target it was built for, met or not."""
+    rows = [
+        ("relabel, 1 worker vs robomimic-style reference", results["relabel"]["speedup_vs_reference"], 10.0),
+        ("relabel, 2 workers vs 1", results["relabel"]["scaling_2_vs_1"], 1.7),
+        ("window sampler vs per-item reference", results["sampler"]["speedup"], 30.0),
+        ("training step, interleaved vs Hugging Face DT", results["train"].get("ours-interleaved_vs_hf_speed"), 1.0),
+    ]
+    lines = ["| measure | ratio | target | |", "|---|---|---|---|"]
+    for name, ratio, target in rows:
+        if ratio is None:
+            lines.append(f"| {name} | skipped | {target:g}x | |")
+        else:
+            lines.append(f"| {name} | {ratio:.2f}x | {target:g}x | {'met' if ratio >= target else 'missed'} |")
+    pct = results["sampler"]["sampler_pct_of_train_step"]
+    lines.append(f"| sampler share of a training step | {pct:.2f}% | < 5% | {'met' if pct < 5 else 'missed'} |")
+    if "inspect" in results:
+        s100 = results["inspect"]["dtdata_s_per_100_episodes"]
+        lines.append(f"| inspect, s per 100 episodes of 200 steps | {s100:.2f} s | < 2 s | "
+                     f"{'met' if s100 < 2 else 'missed'} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -58,7 +88,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     parser.add_argument("--workdir", type=Path, default=Path("bench-out"))
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
+    parser.add_argument("--from-results", type=Path, help="rewrite the report from a results.json, measuring nothing")
     args = parser.parse_args()
+    if args.from_results:
+        write_report(json.loads(args.from_results.read_text()), args.out, seconds=None)
+        return
     from benchmarks.bench_learn import bench_sampler, bench_train
     from benchmarks.bench_relabel import bench_relabel
 
@@ -76,11 +110,23 @@ def main() -> None:
         bench_inspect = None
     if bench_inspect is not None:
         results["inspect"] = bench_inspect(args.workdir / "inspect")
+    results["seconds"] = time.time() - t0
+    (args.workdir / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    write_report(results, args.out, seconds=results["seconds"])
+    print(args.out.read_text())
+
+
+def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> None:
+    seconds = seconds if seconds is not None else results.get("seconds", 0.0)
     sections = [
         "# Benchmarks",
         "",
         f"`make bench` on {platform.machine()}, {platform.python_version()}, "
-        f"{time.strftime('%Y-%m-%d')}; {time.time() - t0:.0f} s in all. Ratios are measured side by side in this one run.",
+        f"{time.strftime('%Y-%m-%d')}; {seconds:.0f} s in all. Ratios are measured side by side in this one run.",
+        "",
+        "## Against the targets",
+        "",
+        _targets(results),
         "",
         _relabel_section(results["relabel"]),
         "",
@@ -108,9 +154,7 @@ def main() -> None:
     ]
     if "inspect" in results:
         sections += ["", "## Inspect (rerun logging)", "", _table(results["inspect"])]
-    args.out.write_text("\n".join(sections) + "\n")
-    (args.workdir / "results.json").write_text(json.dumps(results, indent=1, default=str))
-    print(args.out.read_text())
+    out.write_text("\n".join(sections) + "\n")
 
 
 if __name__ == "__main__":
