@@ -47,35 +47,6 @@ def _error(exc: Exception) -> None:
     sys.stderr.write(f"error: {' '.join(str(exc).split())}\n")
 
 
-@contextlib.contextmanager
-def _progress(enabled: bool = True) -> Iterator[Callable[[str, int, int], None]]:
-    """A rich progress bar keyed by description; the callback is (description, done, total)."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    if not enabled or not err.is_terminal:
-        yield lambda desc, done, total: None
-        return
-    bars: dict[str, Any] = {}
-    with Progress(
-        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        TimeRemainingColumn(), console=err, transient=False,
-    ) as prog:
-
-        def update(desc: str, done: int, total: int) -> None:
-            if desc not in bars:
-                bars[desc] = prog.add_task(desc, total=total)
-            prog.update(bars[desc], completed=done, total=total)
-
-        yield update
-
-
 def _print_json(obj: Any) -> None:
     sys.stdout.write(json.dumps(obj, indent=1, default=str) + "\n")
 
@@ -354,8 +325,9 @@ def select_episodes(
 
 
 @contextlib.contextmanager
-def _run_progress(enabled: bool = True) -> Iterator[Callable[..., None]]:
-    """Like `_progress`, with a note after each bar (the training loss); the callback is (desc, done, total[, note])."""
+def _progress(enabled: bool = True) -> Iterator[Callable[..., None]]:
+    """Rich progress bars keyed by description, with counts, ETA and an optional note after each bar (the
+    training loss); the callback is (description, done, total[, note])."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -441,7 +413,7 @@ def train(
             steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, eval_episodes=eval_episodes,
             eval_horizon=horizon, workers=workers,
         )
-        with _run_progress(not as_json) as progress:
+        with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
 
     result = _call(go)
@@ -477,7 +449,7 @@ def evaluate(
     def go():
         config = pipeline.EvaluateConfig(run_dir, episodes=episodes, target_return=target_return, workers=workers,
                                          horizon=horizon, seed=seed, record=record, engine=engine, address=address)
-        with _run_progress(not as_json) as progress:
+        with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
 
     result = _call(go)
