@@ -23,7 +23,7 @@ import pyarrow as pa
 from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
-from dtdata.io.store import Store
+from dtdata.io.store import Store, column_to_numpy
 
 
 def open_store(path: str | Path) -> Dataset:
@@ -162,7 +162,7 @@ class Selection:
                              f"{self.num_steps}", file=self.store.path / self.task, field=Q.LENGTH)
         table = _in_episode_order(table)
         specs = self.store.column_specs(self.task)
-        return {c: _to_numpy(table.column(c), specs[c].shape if c in specs else ()) for c in columns}
+        return {c: column_to_numpy(table.column(c), specs[c].shape if c in specs else None) for c in columns}
 
 
 def _manifest_stamp(path: Path) -> tuple[int, int] | None:
@@ -185,9 +185,3 @@ def _in_episode_order(table: pa.Table) -> pa.Table:
     return table.sort_by([(S.EPISODE, "ascending"), (S.STEP, "ascending")])
 
 
-def _to_numpy(column: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
-    arr = column.combine_chunks()
-    if pa.types.is_fixed_size_list(arr.type):
-        flat = arr.flatten().to_numpy(zero_copy_only=False)
-        return flat.reshape(len(arr), *(shape or (arr.type.list_size,)))
-    return arr.to_numpy(zero_copy_only=False)

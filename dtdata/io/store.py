@@ -14,7 +14,7 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -145,10 +145,18 @@ class Store:
         return pq.read_table(self.path / task / S.EPISODES_FILE)
 
     def model_xml(self, task: str, sha256: str) -> str:
-        table = pq.read_table(self.path / task / S.MODELS_FILE, filters=[("model_sha256", "=", sha256)])
-        if table.num_rows == 0:
-            raise StoreError(f"no model with sha256 {sha256[:12]}", file=self.path / task / S.MODELS_FILE)
-        return table.column("model_xml")[0].as_py()
+        return self.model_xmls(task, [sha256])[sha256]
+
+    def model_xmls(self, task: str, shas: Iterable[str]) -> dict[str, str]:
+        """Model XMLs by sha256, in one filtered read (Lift has one model per episode)."""
+        want = sorted(set(shas))
+        path = self.path / task / S.MODELS_FILE
+        table = pq.read_table(path, filters=[("model_sha256", "in", want)])
+        found = dict(zip(table["model_sha256"].to_pylist(), table["model_xml"].to_pylist(), strict=True))
+        missing = [s for s in want if s not in found]
+        if missing:
+            raise StoreError(f"no model with sha256 {missing[0][:12]}", file=path)
+        return found
 
     def read_steps(
         self,
@@ -343,6 +351,30 @@ def _in_use(staging: Path) -> bool:
         return time.time() - staging.stat().st_mtime < 60
     except FileNotFoundError:
         return False
+
+
+def to_arrow(arr: np.ndarray, width: int | None) -> pa.Array:
+    """(N, *shape) numpy -> Arrow: scalars as they are, anything wider as a fixed-size list (zero-copy)."""
+    if width is None:
+        return pa.array(arr)
+    flat = np.ascontiguousarray(arr).reshape(-1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat), width)
+
+
+def column_to_numpy(col: pa.ChunkedArray | pa.Array, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """A steps column back to numpy: scalars as [N], fixed-size lists as [N, *shape] (default [N, width])."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if not pa.types.is_fixed_size_list(arr.type):
+        return arr.to_numpy(zero_copy_only=False)
+    return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), *(shape or (arr.type.list_size,)))
+
+
+def episode_runs(ids: np.ndarray) -> list[tuple[int, int]]:
+    """(start, end) row ranges of the runs of equal episode ids in a steps table (whole episodes in order)."""
+    if len(ids) == 0:
+        return []
+    cuts = (np.flatnonzero(np.diff(ids)) + 1).tolist()
+    return list(zip([0, *cuts], [*cuts, len(ids)], strict=True))
 
 
 def write_table_atomic(table: pa.Table, path: Path, **kwargs: Any) -> None:

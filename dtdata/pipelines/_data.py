@@ -17,7 +17,7 @@ import pyarrow as pa
 from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
-from dtdata.io.store import Store
+from dtdata.io.store import Store, column_to_numpy
 
 log = logging.getLogger(__name__)
 
@@ -165,10 +165,8 @@ def _offsets(episode_col: np.ndarray, ids: np.ndarray, lengths: np.ndarray, wher
 
 def _matrix(col: pa.ChunkedArray) -> np.ndarray:
     """A fixed-size-list column as an [N, width] array (a scalar column as [N, 1])."""
-    arr = col.combine_chunks()
-    if not pa.types.is_fixed_size_list(arr.type):
-        return arr.to_numpy(zero_copy_only=False).reshape(len(arr), 1)
-    return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), arr.type.list_size)
+    values = column_to_numpy(col)
+    return values.reshape(len(values), -1)
 
 
 def _by_source(chosen: Any, sources: list[str]) -> dict[str, dict[str, Any]]:

@@ -154,13 +154,9 @@ def _step(env: Any, ep: EpisodeRollout, action: np.ndarray) -> dict[str, np.ndar
     ep.actions.append(action)
     env.step(action)
     env.sim.forward()  # step() ends on a physics step: bring derived quantities up to the new state
-    ep.success.append(bool(env._check_success()))
-    shaping = env.reward_shaping
-    env.reward_shaping = True
-    try:
-        ep.dense.append(float(env.reward(None)))
-    finally:
-        env.reward_shaping = shaping
+    success, dense = E.read_signals(env)
+    ep.success.append(success)
+    ep.dense.append(dense)
     return E.observe(env)
 
 

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io import robomimic as rm
-from dtdata.io.store import Store, Transaction, new_task_manifest, write_table_atomic
+from dtdata.io.store import Store, Transaction, new_task_manifest, to_arrow, write_table_atomic
 
 log = logging.getLogger(__name__)
 
@@ -202,14 +202,6 @@ def _merge_columns(tm: dict[str, Any], specs: dict[str, S.ColumnSpec], path: Pat
 def _schema(specs: dict[str, S.ColumnSpec]) -> pa.Schema:
     fields = [pa.field(S.EPISODE, pa.int64()), pa.field(S.STEP, pa.int32())]
     return pa.schema(fields + [pa.field(c, s.arrow_type) for c, s in specs.items()])
-
-
-def to_arrow(arr: np.ndarray, width: int | None) -> pa.Array:
-    """(N, *shape) numpy -> Arrow: scalars as they are, anything wider as a fixed-size list (zero-copy)."""
-    if width is None:
-        return pa.array(arr)
-    flat = np.ascontiguousarray(arr).reshape(-1)
-    return pa.FixedSizeListArray.from_arrays(pa.array(flat), width)
 
 
 def _demo_table(demo: rm.Demo, specs: dict[str, S.ColumnSpec], episode: int, path: Path) -> pa.Table:

@@ -14,7 +14,7 @@ import pyarrow as pa
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io import robomimic as rm
-from dtdata.io.store import Store
+from dtdata.io.store import Store, column_to_numpy, episode_runs
 
 FORMATS = ("robomimic",)
 
@@ -87,23 +87,23 @@ def iter_demos(store: Store, task: str, entry: dict[str, Any], episodes) -> Iter
     columns = [c for c in specs if c in store.steps_schema(task).names]
     for group in store.iter_part_row_groups(entry["part"]):
         ids = group[S.EPISODE].to_numpy()
-        cuts = np.flatnonzero(np.diff(ids)) + 1
-        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(ids)], strict=True):
+        shas = {ep_by_id[int(i)]["model_sha256"] for i in np.unique(ids) if int(i) in ep_by_id} - {None}
+        if shas - models.keys():
+            models.update(store.model_xmls(task, shas - models.keys()))
+        for lo, hi in episode_runs(ids):
             row = ep_by_id.get(int(ids[lo]))
             if row is None:
                 raise StoreError("steps hold an episode the episodes table does not", file=entry["part"], episode=int(ids[lo]))
             part = group.slice(lo, hi - lo)
-            yield _demo_from(store, task, row, part, specs, columns, models)
+            yield _demo_from(row, part, specs, columns, models)
 
 
-def _demo_from(store, task, row, part: pa.Table, specs, columns, models) -> rm.Demo:
+def _demo_from(row: dict[str, Any], part: pa.Table, specs: dict[str, S.ColumnSpec], columns: list[str],
+               models: dict[str, str]) -> rm.Demo:
     h5 = json.loads(row["h5_attrs"])
     attrs = rm.decode_attrs(h5["attrs"])
     if h5.get("model_file"):
-        sha = row["model_sha256"]
-        if sha not in models:
-            models[sha] = store.model_xml(task, sha)
-        xml = models[sha]
+        xml = models[row["model_sha256"]]
         attrs_out = {"model_file": xml if h5["model_file"] == "str" else np.bytes_(xml.encode())}
         attrs_out.update(attrs)
         attrs = attrs_out
@@ -112,7 +112,8 @@ def _demo_from(store, task, row, part: pa.Table, specs, columns, models) -> rm.D
         if col not in part.column_names:
             continue
         spec = specs[col]
-        datasets[spec.dataset] = column_to_numpy(part[col], spec)
+        # back to the (N, *shape) array it was, in its recorded dtype
+        datasets[spec.dataset] = column_to_numpy(part[col], spec.shape).astype(np.dtype(spec.dtype), copy=False)
     return rm.Demo(
         name=row["demo"],
         attrs=attrs,
@@ -122,12 +123,3 @@ def _demo_from(store, task, row, part: pa.Table, specs, columns, models) -> rm.D
     )
 
 
-def column_to_numpy(col: pa.ChunkedArray | pa.Array, spec: S.ColumnSpec) -> np.ndarray:
-    """A steps column back to the (N, *shape) array it was, in its recorded dtype."""
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    n = len(arr)
-    if spec.width is None:
-        values = arr.to_numpy(zero_copy_only=False)
-    else:
-        values = arr.flatten().to_numpy(zero_copy_only=False).reshape(n, *spec.shape)
-    return values.astype(np.dtype(spec.dtype), copy=False)

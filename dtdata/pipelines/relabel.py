@@ -23,7 +23,7 @@ from dtdata import schemas as S
 from dtdata.engines import ENGINES
 from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError
 from dtdata.io.shards import ShardSet
-from dtdata.io.store import Store, Transaction
+from dtdata.io.store import Store, Transaction, column_to_numpy, episode_runs
 from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
 
 log = logging.getLogger(__name__)
@@ -132,10 +132,10 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     have_cols = set(store.steps_schema(task).names)
     if all(tm["rewards"].get(n) == d and S.reward_column(n) in have_cols for n, d in defs.items()):
         return TaskSummary(task, list(defs), up_to_date=True), None
-    _check_inputs(store, task)
+    eps = store.episodes(task, ["episode", "source_file", "demo", "length", "model_sha256"])  # read once
+    _check_inputs(store, task, eps)
     t0 = time.perf_counter()
     signals = R.signals_needed(list(defs), config.params)
-    eps = store.episodes(task, ["episode", "source", "source_file", "demo", "length"])
     names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
     shards = ShardSet(store.path, "relabel", _shard_key(store, task, defs, signals, config))
     resumed = shards.count()
@@ -156,7 +156,8 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
                 prewarm(task, tm["sources"][entry["source"]]["env_args"], signals, config.fidelity)
             except DtdataError as exc:
                 raise SimulationError(exc.message, file=entry["name"], field=exc.field) from exc
-    results = _replay_all(store, task, todo, signals, config, engine)
+    shas = dict(eps.select("episode", "model_sha256").iter_rows())
+    results = _replay_all(store, task, todo, signals, config, engine, shas)
     for entry, sh in todo:
         try:
             batch = [next(results) for _ in sh.episodes]
@@ -177,7 +178,7 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names, resumed)
     txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
     # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
-    stale = [c for c in store.episodes(task).columns
+    stale = [c for c in pq.read_schema(store.path / task / S.EPISODES_FILE).names
              if c.startswith(("return.", "percentile.")) or c in ("success", "success_step")]
     txn.drop_episode_columns(task, stale)
     tm_new = txn.manifest["tasks"][task]
@@ -199,7 +200,7 @@ def _plan_shards(store: Store, entry: dict[str, Any], size: int) -> list[Shard]:
     out = []
     for rg, group in enumerate(store.iter_part_row_groups(entry["part"], [S.EPISODE])):
         ids = group[S.EPISODE].to_numpy()
-        order = ids[np.r_[0, np.flatnonzero(np.diff(ids)) + 1]].tolist()
+        order = [int(ids[lo]) for lo, _ in episode_runs(ids)]
         for k in range(0, len(order), size):
             out.append(Shard(f"{Path(entry['part']).stem}-{entry['source']}-{rg}-{k // size}", entry["part"], rg,
                              tuple(order[k : k + size])))
@@ -213,13 +214,12 @@ def _shard_result(results: list[EpisodeSignals], defs: dict, params: R.RewardPar
     return pa.table(cols), {"fidelity": [{"episode": r.episode, **r.fidelity} for r in results]}
 
 
-def _check_inputs(store: Store, task: str) -> None:
+def _check_inputs(store: Store, task: str, eps) -> None:
     specs = store.column_specs(task)
     for entry in store.files(task):
         for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
             if col not in specs or col not in pq.read_schema(store.path / entry["part"]).names:
                 raise InputError("missing dataset: relabelling replays recorded states", file=entry["name"], field=ds)
-    eps = store.episodes(task, ["demo", "source_file", "model_sha256"])
     missing = eps.filter(eps["model_sha256"].is_null())
     if missing.height:
         row = missing.row(0, named=True)
@@ -227,16 +227,16 @@ def _check_inputs(store: Store, task: str) -> None:
                          episode=row["demo"], field="model_file")
 
 
-def _shard_inputs(store: Store, task: str, shards: list[Shard]) -> Iterator[tuple[Shard, EpisodeInput]]:
+def _shard_inputs(store: Store, task: str, shards: list[Shard],
+                  shas: dict[int, str]) -> Iterator[tuple[Shard, EpisodeInput]]:
     """The episodes of the shards in order, each row group read once, with only the columns replay needs."""
     specs = store.column_specs(task)
-    shas = dict(store.episodes(task, ["episode", "model_sha256"]).iter_rows())
     cached: tuple[tuple[str, int], dict[str, np.ndarray], np.ndarray] | None = None
     for sh in shards:
         if cached is None or cached[0] != (sh.part, sh.row_group):
             cached = ((sh.part, sh.row_group), *_read_group(store, sh, specs))
         _, arrays, ids = cached
-        models = _models(store, task, {shas[e] for e in sh.episodes})
+        models = store.model_xmls(task, (shas[e] for e in sh.episodes))
         for ep in sh.episodes:
             lo, hi = np.searchsorted(ids, ep, "left"), np.searchsorted(ids, ep, "right")
             yield sh, EpisodeInput(
@@ -251,32 +251,20 @@ def _shard_inputs(store: Store, task: str, shards: list[Shard]) -> Iterator[tupl
 
 
 def _read_group(store: Store, sh: Shard, specs: dict[str, S.ColumnSpec]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    have = set(pq.read_schema(store.path / sh.part).names)
+    part = pq.ParquetFile(store.path / sh.part)
     want = [S.STATE, S.ACTION, *(f"obs.{k}" for k in FIDELITY_KEYS), S.REWARD, S.DONE]
-    cols = [c for c in want if c in have]
-    group = pq.ParquetFile(store.path / sh.part).read_row_group(sh.row_group, columns=[S.EPISODE, *cols])
-    return {c: _to_numpy(group[c], specs[c].shape) for c in cols}, group[S.EPISODE].to_numpy()
-
-
-def _models(store: Store, task: str, shas: set[str]) -> dict[str, str]:
-    t = pq.read_table(store.path / task / S.MODELS_FILE, filters=[("model_sha256", "in", sorted(shas))])
-    return dict(zip(t["model_sha256"].to_pylist(), t["model_xml"].to_pylist(), strict=True))
-
-
-def _to_numpy(col: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
-    arr = col.combine_chunks()
-    if not shape:
-        return arr.to_numpy(zero_copy_only=False)
-    return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), *shape)
+    cols = [c for c in want if c in part.schema_arrow.names]
+    group = part.read_row_group(sh.row_group, columns=[S.EPISODE, *cols])
+    return {c: column_to_numpy(group[c], specs[c].shape) for c in cols}, group[S.EPISODE].to_numpy()
 
 
 def _replay_all(store: Store, task: str, todo: list[tuple[dict[str, Any], Shard]], signals: frozenset[str],
-                config: RelabelConfig, engine: Any) -> Iterator[EpisodeSignals]:
+                config: RelabelConfig, engine: Any, shas: dict[int, str]) -> Iterator[EpisodeSignals]:
     from dtdata.sim.replay import replay_in_worker
 
     sources = store.task(task)["sources"]
     env_of = {sh.id: sources[entry["source"]]["env_args"] for entry, sh in todo}
-    inputs = _shard_inputs(store, task, [sh for _, sh in todo])
+    inputs = _shard_inputs(store, task, [sh for _, sh in todo], shas)
     items = ((env_of[sh.id], ep) for sh, ep in inputs)
     yield from engine.map(replay_in_worker, items, args=(task, signals, config.fidelity))
 

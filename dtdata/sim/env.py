@@ -20,17 +20,10 @@ from typing import Any
 import numpy as np
 
 from dtdata.errors import ConfigError, SimulationError
+from dtdata.schemas import TASKS, task_of  # noqa: F401  (the task table is the store's; re-exported here)
 
 log = logging.getLogger(__name__)
 
-TASKS: dict[str, str] = {
-    "lift": "Lift",
-    "can": "PickPlaceCan",
-    "square": "NutAssemblySquare",
-    "transport": "TwoArmTransport",
-    "tool_hang": "ToolHang",
-}
-_ENV_TO_TASK = {env_name: task for task, env_name in TASKS.items()}
 
 ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
 
@@ -56,11 +49,6 @@ _COMPOSITE_TYPES = {"BASIC", "HYBRID_MOBILE_BASE", "WHOLE_BODY_IK", "WHOLE_BODY_
 
 _MODEL_CACHE_SIZE = 8
 _model_cache: OrderedDict[str, Any] = OrderedDict()  # sha256 of processed XML -> compiled mujoco.MjModel
-
-
-def task_of(env_name: str) -> str:
-    """The task name of a robosuite env_name; unknown env names become their lower-case selves."""
-    return _ENV_TO_TASK.get(env_name, env_name.lower())
 
 
 def default_env_args(task: str, *, reward_shaping: bool) -> dict[str, Any]:
@@ -303,6 +291,20 @@ def observe(env: Any) -> dict[str, np.ndarray]:
             if key.startswith(prefix) and key not in out and not key.endswith("proprio-state"):
                 out[key] = np.array(value)
     return out
+
+
+def read_signals(env: Any, *, dense: bool = True) -> tuple[bool, float | None]:
+    """Success and robosuite's shaped reward of the current, forwarded state: the signals every reward is
+    built from, read the same way by relabelling and by evaluation (never step()'s substep-stale reward)."""
+    success = bool(env._check_success())
+    if not dense:
+        return success, None
+    shaping = env.reward_shaping
+    env.reward_shaping = True
+    try:
+        return success, float(env.reward(None))
+    finally:
+        env.reward_shaping = shaping
 
 
 def step_to_next_state(

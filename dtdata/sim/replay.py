@@ -58,10 +58,7 @@ class Replayer:
         self.task = task
         self.signals = signals
         self.fidelity = fidelity
-        self.reward_scale = env_args.get("env_kwargs", {}).get("reward_scale", 1.0)
         self._patcher: ModelPatcher | None = None
-        self.fast_loads = 0
-        self.full_loads = 0
 
     # --- model loading --------------------------------------------------------------------------------
 
@@ -72,11 +69,9 @@ class Replayer:
         # The patch compiles no mesh, so it needs no asset paths: the recorded XML is compared as it is.
         if self._patcher is not None and self._patcher.patch(xml):
             mujoco.mj_resetData(self._patcher.model, self.env.sim.data._data)
-            self.fast_loads += 1
             return
         E.restore_model(self.env, xml)
         self._patcher = ModelPatcher(xml, self.env.sim.model._model)
-        self.full_loads += 1
 
     # --- per episode ----------------------------------------------------------------------------------
 
@@ -113,14 +108,9 @@ class Replayer:
         return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err))
 
     def _signals_at(self, t: int, success: np.ndarray, dense: np.ndarray | None) -> None:
-        success[t] = bool(self.env._check_success())
+        success[t], value = E.read_signals(self.env, dense=dense is not None)
         if dense is not None:
-            shaping = self.env.reward_shaping
-            self.env.reward_shaping = True
-            try:
-                dense[t] = float(self.env.reward(None))
-            finally:
-                self.env.reward_shaping = shaping
+            dense[t] = value
 
     def _compare_obs(self, ep: EpisodeInput, k: int, err: dict[str, float]) -> None:
         now = observe_fidelity(self.env)

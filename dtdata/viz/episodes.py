@@ -20,7 +20,7 @@ import pyarrow as pa
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
-from dtdata.io.store import Store
+from dtdata.io.store import Store, column_to_numpy, episode_runs
 
 TIMELINE = "step"
 SERIES = "/series"
@@ -116,26 +116,12 @@ def episode_color(row: dict[str, Any], color_by: str | None) -> tuple[int, int, 
     return SOURCE_COLORS.get(row.get("source", ""), OTHER_COLOR)
 
 
-def to_numpy(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
-    """A steps column as numpy: [N] for scalars, [N, W] for fixed-size lists."""
-    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    if pa.types.is_fixed_size_list(array.type):
-        width = array.type.list_size
-        return array.flatten().to_numpy(zero_copy_only=False).reshape(len(array), width)
-    return array.to_numpy(zero_copy_only=False)
-
-
 def split_by_episode(table: pa.Table, columns: Sequence[str]) -> dict[int, dict[str, np.ndarray]]:
     """Steps (any order) -> episode id -> column -> its array in step order."""
     table = table.sort_by([(S.EPISODE, "ascending"), (S.STEP, "ascending")])
     ids = table.column(S.EPISODE).to_numpy()
-    arrays = {c: to_numpy(table.column(c)) for c in [S.STEP, *columns]}
-    starts = np.concatenate([[0], np.flatnonzero(np.diff(ids)) + 1, [len(ids)]]).astype(np.int64)
-    out: dict[int, dict[str, np.ndarray]] = {}
-    for lo, hi in zip(starts[:-1], starts[1:], strict=True):
-        if hi > lo:
-            out[int(ids[lo])] = {c: a[lo:hi] for c, a in arrays.items()}
-    return out
+    arrays = {c: column_to_numpy(table.column(c)) for c in [S.STEP, *columns]}
+    return {int(ids[lo]): {c: a[lo:hi] for c, a in arrays.items()} for lo, hi in episode_runs(ids)}
 
 
 def step_columns(store: Store, task: str, kinds: Sequence[str]) -> list[str]:
