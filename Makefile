@@ -3,6 +3,7 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+ORACLE  := $(VENV)/.oracle
 DEMO    ?= demo-out
 
 .PHONY: install test demo lint bench clean
@@ -16,7 +17,15 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,ray]'
 	touch $(STAMP)
 
-test: install
+# robomimic's own scripts, the tests' oracle. --no-deps: its metadata asks for torchvision and transformers<5,
+# which do not install beside the pinned CPU torch; the few packages its data scripts import are listed here and
+# torchvision/diffusers/matplotlib are import-only stubs (tests/robomimic_oracle.py).
+$(ORACLE): $(STAMP)
+	$(BIN)/python -m pip install --quiet -c constraints.txt psutil imageio pillow tensorboardX termcolor tqdm huggingface_hub
+	$(BIN)/python -m pip install --quiet --no-deps -c constraints.txt praxis-robomimic
+	touch $(ORACLE)
+
+test: install $(ORACLE)
 	$(BIN)/python -m pytest -q
 
 lint: install
