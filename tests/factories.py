@@ -61,3 +61,35 @@ def make_file(path: Path, n_demos: int = 4, *, seed: int = 0, lengths: list[int]
         demo_names=names,
     )
     return rm.write_file(path, meta, demos)
+
+
+CAMERAS = ("agentview_image", "robot0_eye_in_hand_image")
+
+
+def camera_frames(n: int, size: int = 84, *, seed: int = 0) -> np.ndarray:
+    """Synthetic uint8 (n, size, size, 3) camera frames: a fixed scene that shifts and flickers step by step."""
+    rng = np.random.default_rng(seed)
+    scene = rng.integers(0, 256, (size, 2 * size, 3), dtype=np.uint8)
+    shift = np.arange(n) % size
+    frames = np.stack([scene[:, s : s + size] for s in shift])
+    return frames ^ rng.integers(0, 4, frames.shape, dtype=np.uint8)  # a little per-pixel noise
+
+
+def add_cameras(src: Path, dst: Path, size: int = 84, cameras: tuple[str, ...] = CAMERAS) -> Path:
+    """A copy of a robomimic file with camera frames added to every demo's obs and next_obs."""
+    import shutil
+
+    import h5py
+
+    shutil.copyfile(src, dst)
+    with h5py.File(dst, "r+") as h5:
+        for i, name in enumerate(sorted(h5["data"], key=rm.demo_sort_key)):
+            demo = h5["data"][name]
+            n = demo["actions"].shape[0]
+            for j, cam in enumerate(cameras):
+                frames = camera_frames(n + 1, size, seed=1000 * i + j)
+                if "obs" in demo:
+                    demo["obs"].create_dataset(cam, data=frames[:-1])
+                if "next_obs" in demo:
+                    demo["next_obs"].create_dataset(cam, data=frames[1:])
+    return dst

@@ -45,7 +45,10 @@ def test_store_layout_and_columns(tmp_path):
     assert schema.field("obs.object").type.list_size == 10
     assert str(schema.field("obs.robot0_eef_quat_site").type.value_type) == "float"
     assert str(schema.field("state").type.value_type) == "double"
-    assert schema.field("obs.agentview_image").type.list_size == 8 * 8 * 3
+    assert "obs.agentview_image" not in schema.names  # camera frames live in the frames part
+    frames = pq.read_schema(tmp_path / "store" / "lift" / "frames" / "source=mh" / "part-00000.parquet")
+    assert frames.names == ["episode", "step", "obs.agentview_image"]
+    assert frames.field("obs.agentview_image").type.list_size == 8 * 8 * 3
     eps = store.episodes("lift")
     assert eps["length"].to_list() == [5, 6, 7]
     assert eps["source"].to_list() == ["mh"] * 3

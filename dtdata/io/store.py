@@ -25,6 +25,7 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io.layout import GroupCache, beside, frames_columns, row_group_bounds
 
 log = logging.getLogger(__name__)
 
@@ -166,26 +167,86 @@ class Store:
         episodes: Sequence[int] | None = None,
         sources: Sequence[str] | None = None,
     ) -> pa.Table:
-        """Steps of a task: only the named columns (plus episode and step), only the named episodes."""
+        """Steps of a task: only the named columns (plus episode and step), only the named episodes.
+
+        Any column may be named, heavy ones too: they are read from the frames parts and put beside the
+        light columns row for row.
+        """
         import pyarrow.dataset as ds
 
         schema = self.steps_schema(task)
         missing = [c for c in columns if c not in schema.names]
         if missing:
             raise StoreError(f"has no steps column {missing[0]!r}", file=self.path / task, field=missing[0])
-        paths = [str(p) for p in self.part_paths(task, sources)]
+        entries = self.files(task, sources)
         cols = list(dict.fromkeys([S.EPISODE, S.STEP, *columns]))
-        if not paths:
+        if not entries:
             return schema.empty_table().select(cols)
+        if any(set(cols) & set(frames_columns(e)) for e in entries):
+            tables = [t for e in entries for t in self.iter_file_steps(e, cols[2:], episodes=episodes)]
+            return pa.concat_tables(tables) if tables else schema.empty_table().select(cols)
+        paths = [str(self.path / e["part"]) for e in entries]
         dataset = ds.dataset(paths, schema=schema, format="parquet")
         filt = pc.field(S.EPISODE).isin(pa.array(np.asarray(episodes, dtype=np.int64))) if episodes is not None else None
         return dataset.to_table(columns=cols, filter=filt)
 
     def iter_part_row_groups(self, part: str | Path, columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
-        """A part file's row groups in order; each holds whole episodes."""
+        """A file's steps in order, given its steps part; each table holds whole episodes.
+
+        Light columns only: the steps part's row groups, one table each. With heavy columns (or all columns,
+        `columns=None`, of a file with frames): `iter_file_steps`.
+        """
+        entry = self._entry_of(str(part))
+        heavy = frames_columns(entry) if entry is not None else []
+        if heavy and (columns is None or set(columns) & set(heavy)):
+            yield from self.iter_file_steps(entry, columns)
+            return
         pf = pq.ParquetFile(self.path / part)
         for i in range(pf.num_row_groups):
             yield pf.read_row_group(i, columns=list(columns) if columns else None)
+
+    def iter_file_steps(self, entry: dict[str, Any], columns: Sequence[str] | None = None, *,
+                        episodes: Sequence[int] | None = None) -> Iterator[pa.Table]:
+        """One file's steps in order, in tables of whole episodes, the named columns from wherever they live.
+
+        Holds at most one row group of each part (of the columns asked for): the tables are cut at every
+        row-group boundary of either part, and both parts cut only between episodes.
+        """
+        light = pq.ParquetFile(self.path / entry["part"])
+        heavy_all = frames_columns(entry)
+        if columns is None:
+            columns = [c for c in light.schema_arrow.names if c not in S.STEP_KEY_COLUMNS] + heavy_all
+        want = list(dict.fromkeys(c for c in columns if c not in S.STEP_KEY_COLUMNS))
+        heavy_cols = [c for c in want if c in heavy_all]
+        light_cols = [S.EPISODE, S.STEP, *(c for c in want if c not in heavy_all)]
+        frames = pq.ParquetFile(self.path / entry["frames"]["part"]) if heavy_cols else None
+        cuts = row_group_bounds(light)
+        if frames is not None:
+            fcuts = row_group_bounds(frames)
+            if fcuts[-1] != cuts[-1]:
+                raise StoreError(f"frames part has {fcuts[-1]} rows, its steps part {cuts[-1]}",
+                                 file=self.path / entry["frames"]["part"])
+            cuts = sorted(set(cuts) | set(fcuts))
+        mask = None
+        if episodes is not None:
+            ids = light.read(columns=[S.EPISODE])[S.EPISODE]
+            mask = pc.is_in(ids, value_set=pa.array(np.asarray(episodes, dtype=np.int64))).combine_chunks()
+        light_rows, frame_rows = GroupCache(light, light_cols), GroupCache(frames, [S.EPISODE, *heavy_cols])
+        for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
+            keep = mask.slice(lo, hi - lo) if mask is not None else None
+            if keep is not None and not pc.any(keep).as_py():
+                continue
+            table = light_rows.rows(lo, hi)
+            if frames is not None:
+                table = beside(table, frame_rows.rows(lo, hi), self.path / entry["frames"]["part"])
+            yield (table if keep is None else table.filter(keep)).select([S.EPISODE, S.STEP, *want])
+
+    def _entry_of(self, part: str) -> dict[str, Any] | None:
+        for tm in self.manifest["tasks"].values():
+            for entry in tm["files"]:
+                if entry["part"] == part:
+                    return entry
+        return None
 
     # --- writing ---------------------------------------------------------------------------------------
 

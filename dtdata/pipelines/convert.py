@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io import robomimic as rm
+from dtdata.io.layout import GroupWriter
 from dtdata.io.store import Store, Transaction, new_task_manifest, to_arrow, write_table_atomic
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,8 @@ class ConvertConfig:
     files: tuple[Path, ...]
     out: Path
     source: str = "auto"
-    batch_rows: int = 65_536  # a row group holds whole episodes, about this many rows
+    batch_rows: int = 65_536  # a row group holds whole episodes, about this many rows at most
+    row_group_bytes: int = S.ROW_GROUP_BYTES  # ... and at most this many bytes, unless one episode is larger
 
     def __post_init__(self) -> None:
         if not self.files:
@@ -43,6 +45,8 @@ class ConvertConfig:
             raise ConfigError(f"--source must be auto or one of {', '.join(S.SOURCES)}, got {self.source!r}")
         if self.batch_rows < 1:
             raise ConfigError(f"batch_rows must be >= 1, got {self.batch_rows}")
+        if self.row_group_bytes < 1:
+            raise ConfigError(f"row_group_bytes must be >= 1, got {self.row_group_bytes}")
         names = [Path(f).name for f in self.files]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -123,42 +127,45 @@ def _convert_file(
     if old is not None:
         tm["files"].remove(old)
         txn.remove(old["part"])
+        if old.get("frames"):
+            txn.remove(old["frames"]["part"])
     part = old["part"] if old is not None and old["source"] == source else _free_part(tm, task, source)
     if tm["rewards"]:
         log.warning("task %s gained episodes: its relabelled rewards and quality are dropped; re-run relabel", task)
         tm["rewards"] = {}
 
     specs: dict[str, S.ColumnSpec] | None = None
-    writer: pq.ParquetWriter | None = None
+    writers: _Writers | None = None
     ep_rows: list[dict[str, Any]] = []
     models: dict[str, str] = {}
-    batch: list[pa.Table] = []
-    batch_rows = steps = 0
+    steps = 0
     next_id = int(txn.manifest.get("next_episode", 0))
     membership = _mask_membership(meta)
     try:
-        for i, demo in enumerate(reader.iter_demos()):
+        for i, demo in enumerate(reader.iter_demos()):  # one demo in memory, plus a row group of each part
             if specs is None:
                 specs = _specs_of(demo)
                 _merge_columns(tm, specs, path, demo.name)
-                writer = pq.ParquetWriter(txn.path_for(part), _schema(specs), compression="zstd")
+                writers = _Writers(txn, part, specs, config)
             table = _demo_table(demo, specs, next_id, path)
             ep_rows.append(_episode_row(demo, next_id, task, source, path.name, i, membership, models))
             next_id += 1
             steps += table.num_rows
-            batch.append(table)
-            batch_rows += table.num_rows
-            if batch_rows >= config.batch_rows:
-                _flush(writer, batch)
-                batch, batch_rows = [], 0
+            writers.add(table)
+            del demo, table
             if progress:
                 progress(path.name, i + 1, len(meta.demo_names))
-        _flush(writer, batch)
-    finally:
-        if writer is not None:
-            writer.close()
+        if writers is not None:
+            writers.close()
+    except BaseException:
+        if writers is not None:
+            writers.discard()
+        raise
     txn.manifest["next_episode"] = next_id
     tm["files"].append(_file_entry(meta, path, source, part, len(ep_rows), steps))
+    if writers is not None and writers.heavy:
+        tm["files"][-1]["frames"] = {"part": S.frames_part_path(part), "columns": writers.heavy}
+        txn.manifest["format_version"] = S.FORMAT_VERSION  # an older store now holds a frames part
     _write_episodes(txn, task, path.name, ep_rows)
     _write_models(txn, task, models)
     return FileSummary(
@@ -226,10 +233,37 @@ def _demo_table(demo: rm.Demo, specs: dict[str, S.ColumnSpec], episode: int, pat
     return pa.table(cols, schema=_schema(specs))
 
 
-def _flush(writer: pq.ParquetWriter | None, batch: list[pa.Table]) -> None:
-    if writer is not None and batch:
-        table = pa.concat_tables(batch)
-        writer.write_table(table, row_group_size=max(1, table.num_rows))
+class _Writers:
+    """A file's steps part (light columns) and, when it has heavy columns, its frames part, written side by side."""
+
+    def __init__(self, txn: Transaction, part: str, specs: dict[str, S.ColumnSpec], config: ConvertConfig) -> None:
+        self.heavy = [c for c, s in specs.items() if S.is_heavy(s.dtype, s.shape)]
+        schema = _schema(specs)
+        self.light_names = [n for n in schema.names if n not in self.heavy]
+        bounds = {"max_bytes": config.row_group_bytes, "max_rows": config.batch_rows}
+        self.light = GroupWriter(txn.path_for(part), pa.schema([schema.field(n) for n in self.light_names]),
+                                 **bounds)
+        self.frames = None
+        if self.heavy:
+            keys = [schema.field(n) for n in (*S.STEP_KEY_COLUMNS, *self.heavy)]
+            # frames: no dictionary pages (pixel values do not repeat by row) and no statistics
+            self.frames = GroupWriter(txn.path_for(S.frames_part_path(part)), pa.schema(keys), **bounds,
+                                      use_dictionary=False, write_statistics=False)
+
+    def add(self, table: pa.Table) -> None:
+        self.light.add(table.select(self.light_names))
+        if self.frames is not None:
+            self.frames.add(table.select([*S.STEP_KEY_COLUMNS, *self.heavy]))
+
+    def close(self) -> None:
+        for w in (self.light, self.frames):
+            if w is not None:
+                w.close()
+
+    def discard(self) -> None:
+        for w in (self.light, self.frames):
+            if w is not None:
+                w.discard()
 
 
 def _mask_membership(meta: rm.FileMeta) -> dict[str, list[str]]:

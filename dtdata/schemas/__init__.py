@@ -8,11 +8,12 @@ import numpy as np
 import pyarrow as pa
 
 FORMAT_NAME = "dtdata"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: heavy columns (camera frames) in frames parts beside the steps parts
 MANIFEST = "dtdata.json"
 EPISODES_FILE = "episodes.parquet"
 MODELS_FILE = "models.parquet"
 STEPS_DIR = "steps"
+FRAMES_DIR = "frames"
 SOURCES = ("ph", "mh", "mg")
 
 # steps columns
@@ -62,6 +63,23 @@ def task_dir(task: str) -> str:
 def steps_part_path(task: str, source: str, part: int) -> str:
     """Relative path of one steps part file."""
     return f"{task}/{STEPS_DIR}/source={source}/part-{part:05d}.parquet"
+
+
+def frames_part_path(steps_part: str) -> str:
+    """The frames part beside a steps part: the same name under `<task>/frames/` instead of `<task>/steps/`."""
+    task, rest = steps_part.split(f"/{STEPS_DIR}/", 1)
+    return f"{task}/{FRAMES_DIR}/{rest}"
+
+
+#: a row group holds whole episodes and, unless one episode alone is larger, at most this many bytes (in memory)
+ROW_GROUP_BYTES = 128 * 2**20
+#: a steps column wider than this (bytes per step), or any image-shaped one, is heavy: it lives in the frames part
+HEAVY_COLUMN_BYTES = 1024
+
+
+def is_heavy(dtype: str | np.dtype, shape: tuple[int, ...]) -> bool:
+    """Camera frames (H, W[, C]) and any other column wider than HEAVY_COLUMN_BYTES per step."""
+    return len(shape) >= 2 or int(np.prod(shape or (1,))) * np.dtype(dtype).itemsize > HEAVY_COLUMN_BYTES
 
 
 def arrow_type_for(dtype: np.dtype, width: int | None) -> pa.DataType:

@@ -1,0 +1,103 @@
+"""How a file's steps lie on disk: light columns in its steps part, heavy ones (camera frames) in its frames part.
+
+Both parts hold the same rows in the same order, keyed by `episode` and `step`; each cuts its row groups
+between episodes only, at most `ROW_GROUP_BYTES` each (unless one episode alone is larger). Readers put the
+two side by side row for row; relabel, quality and selections touch only the steps part.
+"""
+
+from __future__ import annotations
+
+import bisect
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dtdata import schemas as S
+from dtdata.errors import StoreError
+
+
+def frames_columns(entry: dict[str, Any]) -> list[str]:
+    """The heavy columns of a file, held in its frames part (none in a store of format 1)."""
+    frames = entry.get("frames")
+    return list(frames["columns"]) if frames else []
+
+
+def row_group_bounds(pf: pq.ParquetFile) -> list[int]:
+    """Row offsets where the row groups of a Parquet file start, and its row count last."""
+    sizes = [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
+    return np.concatenate([[0], np.cumsum(sizes, dtype=np.int64)]).tolist()
+
+
+class GroupCache:
+    """Rows [lo, hi) of a Parquet file that lie in one row group, reading each row group once, in order."""
+
+    def __init__(self, pf: pq.ParquetFile | None, columns: list[str]) -> None:
+        self.pf, self.columns = pf, columns
+        self.bounds = row_group_bounds(pf) if pf is not None else [0]
+        self.index, self.table = -1, None
+
+    def rows(self, lo: int, hi: int) -> pa.Table:
+        i = bisect.bisect_right(self.bounds, lo) - 1
+        if i != self.index:
+            self.index, self.table = i, None  # drop the old group before reading the next
+            self.table = self.pf.read_row_group(i, columns=self.columns)
+        return self.table.slice(lo - self.bounds[i], hi - lo)
+
+
+def beside(light: pa.Table, heavy: pa.Table, where: Path) -> pa.Table:
+    """Heavy columns put beside the light ones, after checking that the rows are the same episodes."""
+    if not light[S.EPISODE].equals(heavy[S.EPISODE]):
+        raise StoreError("frames part is not aligned with its steps part (episode ids differ)", file=where,
+                         field=S.EPISODE)
+    for name in heavy.column_names[1:]:
+        light = light.append_column(heavy.schema.field(name), heavy[name])
+    return light
+
+
+class GroupWriter:
+    """Writes whole episodes to one Parquet file in row groups bounded in bytes (in memory) and rows.
+
+    A row group closes before the episode that would take it past `max_bytes`, and after the episode that
+    reaches `max_rows`; one episode larger than `max_bytes` is a row group of its own (episodes are never split).
+    """
+
+    def __init__(self, path: Path, schema: pa.Schema, *, max_bytes: int, max_rows: int, **options: Any) -> None:
+        self.path, self.schema, self.max_bytes, self.max_rows = path, schema, max_bytes, max_rows
+        self.options = options
+        self.writer: pq.ParquetWriter | None = None
+        self.batch: list[pa.Table] = []
+        self.rows = self.bytes = 0
+
+    def add(self, episode: pa.Table) -> None:
+        if self.batch and self.bytes + episode.nbytes > self.max_bytes:
+            self.flush()
+        self.batch.append(episode)
+        self.rows += episode.num_rows
+        self.bytes += episode.nbytes
+        if self.rows >= self.max_rows or self.bytes >= self.max_bytes:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.batch:
+            return
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.path, self.schema, compression="zstd", **self.options)
+        table = pa.concat_tables(self.batch)
+        self.batch, self.rows, self.bytes = [], 0, 0
+        self.writer.write_table(table, row_group_size=max(1, table.num_rows))
+
+    def close(self) -> None:
+        """Flush what is left and close the file (an empty file with the schema when nothing was added)."""
+        self.flush()
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.path, self.schema, compression="zstd", **self.options)
+        self.writer.close()
+
+    def discard(self) -> None:
+        """Close without writing what is left (the command failed; its staging folder goes)."""
+        self.batch = []
+        if self.writer is not None:
+            self.writer.close()
