@@ -131,3 +131,38 @@ def test_relabel_rewrites_only_the_steps_part(image_store, generated, tmp_path):
     back = export(ExportConfig(store, out=tmp_path / "back.hdf5")).path  # frames still beside the new steps part
     with h5py.File(back, "r") as h5:
         assert h5["data/demo_0/obs/agentview_image"].shape[1:] == (84, 84, 3)
+
+
+def _as_format_1(store) -> None:
+    """Rewrite a store the way format 1 held it: frames inside the steps part, no frames parts."""
+    manifest = json.loads((store / S.MANIFEST).read_text())
+    for entry in manifest["tasks"]["lift"]["files"]:
+        frames = entry.pop("frames")
+        steps, heavy = pq.read_table(store / entry["part"]), pq.read_table(store / frames["part"])
+        for name in frames["columns"]:
+            steps = steps.append_column(heavy.schema.field(name), heavy[name])
+        pq.write_table(steps, store / entry["part"])
+    shutil.rmtree(store / "lift" / S.FRAMES_DIR)
+    manifest["format_version"] = 1
+    (store / S.MANIFEST).write_text(json.dumps(manifest))
+
+
+def test_format_1_store_still_reads_and_takes_new_files(tmp_path):
+    from tests.factories import make_file
+
+    old = make_file(tmp_path / "lift_ph.hdf5", 3, image=True)
+    new = make_file(tmp_path / "lift_mh.hdf5", 2, seed=1, image=True)
+    convert(ConvertConfig((old,), tmp_path / "store"))
+    _as_format_1(tmp_path / "store")
+    store = Store.open(tmp_path / "store")
+    assert store.read_steps("lift", ["obs.agentview_image"]).num_rows == sum(_lengths(old))
+    assert differences(old, export(ExportConfig(tmp_path / "store", out=tmp_path / "old.hdf5")).path) == []
+    convert(ConvertConfig((new,), tmp_path / "store"))  # the new file in format 2's layout beside the old one
+    manifest = json.loads((tmp_path / "store" / S.MANIFEST).read_text())
+    assert manifest["format_version"] == S.FORMAT_VERSION
+    assert [bool(f.get("frames")) for f in manifest["tasks"]["lift"]["files"]] == [False, True]
+    both = Store.open(tmp_path / "store").read_steps("lift", ["obs.agentview_image", "action"])
+    assert both.num_rows == sum(_lengths(old)) + sum(_lengths(new))
+    for src in (old, new):
+        back = export(ExportConfig(tmp_path / "store", file=src.name, out=tmp_path / f"back-{src.name}")).path
+        assert differences(src, back) == []
