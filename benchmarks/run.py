@@ -88,6 +88,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     parser.add_argument("--workdir", type=Path, default=Path("bench-out"))
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
+    parser.add_argument("--image-demos", type=int, default=120, help="MG episodes of the image-store benchmark")
+    parser.add_argument("--image-scale", type=int, default=4, help="the larger image store, as a multiple")
     parser.add_argument("--from-results", type=Path, help="rewrite the report from a results.json, measuring nothing")
     args = parser.parse_args()
     if args.from_results:
@@ -102,6 +104,9 @@ def main() -> None:
     from benchmarks.bench_convert import bench_convert
 
     results["convert"] = bench_convert([args.workdir / "relabel" / "data" / "lift_mg.hdf5"], args.workdir)
+    from benchmarks.bench_images import bench_images
+
+    results["images"] = bench_images(args.workdir / "images", args.image_demos, args.image_scale)
     results["sampler"] = bench_sampler()
     results["train"] = bench_train()
     try:
@@ -152,6 +157,15 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         "",
         _table(results["train"]),
     ]
+    if "images" in results:
+        from benchmarks.bench_images import report
+
+        sections += ["", "## Image-scale stores (peak RSS and wall time per command)", "",
+                     "Each command a fresh process under `/usr/bin/time -v`, on the generated Lift MG file with two",
+                     "84x84x3 cameras in every step's obs, and on one that holds every demo several times;",
+                     "`relabel_no_images` is relabel on the same store converted without the cameras,",
+                     "`h5py_read` a plain h5py read of every dataset of the image file (benchmarks/bench_images.py).",
+                     "", report(results["images"])]
     if "inspect" in results:
         sections += ["", "## Inspect (rerun logging)", "", _table(results["inspect"])]
     out.write_text("\n".join(sections) + "\n")

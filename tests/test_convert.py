@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -48,7 +49,8 @@ def test_store_layout_and_columns(tmp_path):
     assert "obs.agentview_image" not in schema.names  # camera frames live in the frames part
     frames = pq.read_schema(tmp_path / "store" / "lift" / "frames" / "source=mh" / "part-00000.parquet")
     assert frames.names == ["episode", "step", "obs.agentview_image"]
-    assert frames.field("obs.agentview_image").type.list_size == 8 * 8 * 3
+    assert frames.field("obs.agentview_image").type == pa.binary(8 * 8 * 3)  # one value per step
+    assert store.steps_schema("lift").field("obs.agentview_image").type.list_size == 8 * 8 * 3
     eps = store.episodes("lift")
     assert eps["length"].to_list() == [5, 6, 7]
     assert eps["source"].to_list() == ["mh"] * 3

@@ -93,6 +93,7 @@ def test_read_steps_reads_frames_where_they_live(image_store, image_file):
 
 
 def test_polars_and_duckdb_join_the_parts(image_store):
+    """Frames are one binary value per step (the recorded dtype's bytes, row-major), joined on episode and step."""
     import duckdb
 
     key = ["episode", "step"]
@@ -101,13 +102,17 @@ def test_polars_and_duckdb_join_the_parts(image_store):
     ).sort(key).collect()
     direct = Store.open(image_store).read_steps("lift", ["action", "obs.agentview_image"]).sort_by(
         [("episode", "ascending"), ("step", "ascending")])
+    want = direct["obs.agentview_image"].combine_chunks().flatten().to_numpy().reshape(direct.num_rows, 84, 84, 3)
     assert joined.height == direct.num_rows
-    np.testing.assert_array_equal(joined["obs.agentview_image"].to_numpy().reshape(joined.height, -1),
-                                  direct["obs.agentview_image"].combine_chunks().flatten().to_numpy()
-                                  .reshape(direct.num_rows, -1))
-    n = duckdb.sql(f"""SELECT count(*) FROM '{image_store}/lift/steps/*/*.parquet' s
-                       JOIN '{image_store}/lift/frames/*/*.parquet' f USING (episode, step)""").fetchall()[0][0]
-    assert n == direct.num_rows
+    got = np.stack([np.frombuffer(b, np.uint8).reshape(84, 84, 3) for b in joined["obs.agentview_image"]])
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(joined["action"].to_numpy(), np.stack(direct["action"].to_numpy(zero_copy_only=False)))
+    rows = duckdb.sql(f"""SELECT s.episode, s.step, f."obs.agentview_image" AS frame
+                          FROM '{image_store}/lift/steps/*/*.parquet' s
+                          JOIN '{image_store}/lift/frames/*/*.parquet' f USING (episode, step)
+                          ORDER BY s.episode, s.step""").fetchall()
+    assert len(rows) == direct.num_rows
+    assert [r[2] for r in rows] == [w.tobytes() for w in want]
 
 
 def test_relabel_rewrites_only_the_steps_part(image_store, generated, tmp_path):
@@ -134,13 +139,14 @@ def test_relabel_rewrites_only_the_steps_part(image_store, generated, tmp_path):
 
 
 def _as_format_1(store) -> None:
-    """Rewrite a store the way format 1 held it: frames inside the steps part, no frames parts."""
+    """Rewrite a store the way format 1 held it: frames inside the steps part (as lists), no frames parts."""
     manifest = json.loads((store / S.MANIFEST).read_text())
     for entry in manifest["tasks"]["lift"]["files"]:
-        frames = entry.pop("frames")
-        steps, heavy = pq.read_table(store / entry["part"]), pq.read_table(store / frames["part"])
-        for name in frames["columns"]:
-            steps = steps.append_column(heavy.schema.field(name), heavy[name])
+        steps = pq.read_table(store / entry["part"])
+        frames = Store.open(store).read_steps("lift", entry.pop("frames")["columns"])
+        assert frames["episode"].equals(steps["episode"])
+        for name in frames.column_names[2:]:
+            steps = steps.append_column(frames.schema.field(name), frames[name])
         pq.write_table(steps, store / entry["part"])
     shutil.rmtree(store / "lift" / S.FRAMES_DIR)
     manifest["format_version"] = 1

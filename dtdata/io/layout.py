@@ -57,6 +57,30 @@ def beside(light: pa.Table, heavy: pa.Table, where: Path) -> pa.Table:
     return light
 
 
+def to_blob(col: pa.ChunkedArray | pa.Array, nbytes: int) -> pa.Array:
+    """A heavy column as the frames part holds it: each step's values as one fixed-size binary of `nbytes`.
+
+    (Parquet has no 8-bit integers and gives every list element its own levels: a list of uint8 pixels is
+    written and read about ten times slower than the same bytes as one value per step.)
+    """
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    values = np.ascontiguousarray(arr.flatten().to_numpy(zero_copy_only=False))
+    return pa.FixedSizeBinaryArray.from_buffers(pa.binary(nbytes), len(arr), [None, pa.py_buffer(values)])
+
+
+def from_blob(col: pa.ChunkedArray, list_type: pa.DataType) -> pa.ChunkedArray:
+    """A frames-part column back to the steps column's type (a fixed-size list of the recorded dtype), zero-copy."""
+    width, value_type = list_type.list_size, list_type.value_type
+    chunks = []
+    for chunk in col.chunks:
+        data = chunk.buffers()[1]
+        nbytes = chunk.type.byte_width
+        data = data.slice(chunk.offset * nbytes, len(chunk) * nbytes)
+        values = pa.Array.from_buffers(value_type, len(chunk) * width, [None, data])
+        chunks.append(pa.FixedSizeListArray.from_arrays(values, width))
+    return pa.chunked_array(chunks, type=list_type)
+
+
 class GroupWriter:
     """Writes whole episodes to one Parquet file in row groups bounded in bytes (in memory) and rows.
 

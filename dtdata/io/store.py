@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
-from dtdata.io.layout import GroupCache, beside, frames_columns, row_group_bounds
+from dtdata.io.layout import GroupCache, beside, frames_columns, from_blob, row_group_bounds
 
 log = logging.getLogger(__name__)
 
@@ -220,6 +220,7 @@ class Store:
         heavy_cols = [c for c in want if c in heavy_all]
         light_cols = [S.EPISODE, S.STEP, *(c for c in want if c not in heavy_all)]
         frames = pq.ParquetFile(self.path / entry["frames"]["part"]) if heavy_cols else None
+        specs = self.column_specs(entry["part"].split("/", 1)[0]) if heavy_cols else {}
         cuts = row_group_bounds(light)
         if frames is not None:
             fcuts = row_group_bounds(frames)
@@ -238,7 +239,10 @@ class Store:
                 continue
             table = light_rows.rows(lo, hi)
             if frames is not None:
-                table = beside(table, frame_rows.rows(lo, hi), self.path / entry["frames"]["part"])
+                heavy = frame_rows.rows(lo, hi)
+                heavy = pa.table([heavy[S.EPISODE], *(from_blob(heavy[c], specs[c].arrow_type) for c in heavy_cols)],
+                                 names=[S.EPISODE, *heavy_cols])
+                table = beside(table, heavy, self.path / entry["frames"]["part"])
             yield (table if keep is None else table.filter(keep)).select([S.EPISODE, S.STEP, *want])
 
     def _entry_of(self, part: str) -> dict[str, Any] | None:

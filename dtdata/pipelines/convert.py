@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io import robomimic as rm
-from dtdata.io.layout import GroupWriter
+from dtdata.io.layout import GroupWriter, to_blob
 from dtdata.io.store import Store, Transaction, new_task_manifest, to_arrow, write_table_atomic
 
 log = logging.getLogger(__name__)
@@ -245,15 +245,19 @@ class _Writers:
                                  **bounds)
         self.frames = None
         if self.heavy:
-            keys = [schema.field(n) for n in (*S.STEP_KEY_COLUMNS, *self.heavy)]
-            # frames: no dictionary pages (pixel values do not repeat by row) and no statistics
-            self.frames = GroupWriter(txn.path_for(S.frames_part_path(part)), pa.schema(keys), **bounds,
+            self.nbytes = {c: int(np.prod(specs[c].shape)) * np.dtype(specs[c].dtype).itemsize for c in self.heavy}
+            fields = [schema.field(n) for n in S.STEP_KEY_COLUMNS]
+            fields += [pa.field(c, pa.binary(self.nbytes[c])) for c in self.heavy]
+            # frames: one binary value per step; no dictionary pages or statistics (pixels do not repeat by row)
+            self.frames = GroupWriter(txn.path_for(S.frames_part_path(part)), pa.schema(fields), **bounds,
                                       use_dictionary=False, write_statistics=False)
 
     def add(self, table: pa.Table) -> None:
         self.light.add(table.select(self.light_names))
         if self.frames is not None:
-            self.frames.add(table.select([*S.STEP_KEY_COLUMNS, *self.heavy]))
+            blobs = [to_blob(table[c], self.nbytes[c]) for c in self.heavy]
+            self.frames.add(pa.table([table[S.EPISODE], table[S.STEP], *blobs],
+                                     names=[*S.STEP_KEY_COLUMNS, *self.heavy]))
 
     def close(self) -> None:
         for w in (self.light, self.frames):
