@@ -63,8 +63,10 @@ def to_blob(col: pa.ChunkedArray | pa.Array, nbytes: int) -> pa.Array:
     (Parquet has no 8-bit integers and gives every list element its own levels: a list of uint8 pixels is
     written and read about ten times slower than the same bytes as one value per step.)
     """
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    values = np.ascontiguousarray(arr.flatten().to_numpy(zero_copy_only=False))
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) and col.num_chunks != 1 else col
+    arr = arr.chunk(0) if isinstance(arr, pa.ChunkedArray) else arr
+    width = arr.type.list_size
+    values = arr.values.slice(arr.offset * width, len(arr) * width).to_numpy(zero_copy_only=True)  # no copy
     return pa.FixedSizeBinaryArray.from_buffers(pa.binary(nbytes), len(arr), [None, pa.py_buffer(values)])
 
 
