@@ -172,3 +172,16 @@ def test_format_1_store_still_reads_and_takes_new_files(tmp_path):
     for src in (old, new):
         back = export(ExportConfig(tmp_path / "store", file=src.name, out=tmp_path / f"back-{src.name}")).path
         assert differences(src, back) == []
+
+
+def test_validate_checks_the_frames_part(image_store, tmp_path):
+    from dtdata.pipelines.validate import ValidateConfig
+    from dtdata.pipelines.validate import run as validate
+
+    store = tmp_path / "store"
+    shutil.copytree(image_store, store)
+    assert validate(ValidateConfig(store)).ok
+    frames = pq.read_table(store / FRAMES)
+    pq.write_table(frames.slice(0, frames.num_rows - 1), store / FRAMES)  # one step short
+    problems = validate(ValidateConfig(store)).problems
+    assert [(p.file, p.field) for p in problems] == [(str(store / FRAMES), "episode")]

@@ -119,6 +119,7 @@ def _validate_store(path: Path) -> ValidateResult:
                 if name in pf.schema_arrow.names and pf.schema_arrow.field(name).type != schema.field(name).type:
                     problems.append(Problem(str(part), None, name, f"type {pf.schema_arrow.field(name).type} != {schema.field(name).type}"))
             t = pq.read_table(part, columns=[S.EPISODE, S.STEP])
+            problems += _frames_problems(store, entry, t)
             ids, steps = t[S.EPISODE].to_numpy(), t[S.STEP].to_numpy()
             uniq, first, counts = np.unique(ids, return_index=True, return_counts=True)
             for ep, lo, c in zip(uniq, first, counts, strict=True):
@@ -128,6 +129,22 @@ def _validate_store(path: Path) -> ValidateResult:
                 elif c != want or not np.array_equal(steps[lo : lo + c], np.arange(c)):
                     problems.append(Problem(str(part), str(ep), S.STEP, f"{c} rows, steps not 0..{want - 1}"))
     return ValidateResult(path, "store", n_eps, problems)
+
+
+def _frames_problems(store: Store, entry: dict, keys) -> list[Problem]:
+    """A file's frames part must exist and hold the same rows as its steps part, in the same order."""
+    if not entry.get("frames"):
+        return []
+    path = store.path / entry["frames"]["part"]
+    if not path.exists():
+        return [Problem(str(path), None, None, f"missing frames part of {entry['name']}")]
+    missing = [c for c in entry["frames"]["columns"] if c not in pq.read_schema(path).names]
+    if missing:
+        return [Problem(str(path), None, missing[0], "column missing from the frames part")]
+    frames = pq.read_table(path, columns=[S.EPISODE, S.STEP])
+    if not (frames[S.EPISODE].equals(keys[S.EPISODE]) and frames[S.STEP].equals(keys[S.STEP])):
+        return [Problem(str(path), None, S.EPISODE, "rows differ from its steps part (episode, step)")]
+    return []
 
 
 def _s(x: object) -> str | None:
