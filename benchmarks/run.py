@@ -88,7 +88,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     parser.add_argument("--workdir", type=Path, default=Path("bench-out"))
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
-    parser.add_argument("--image-demos", type=int, default=120, help="MG episodes of the image-store benchmark")
+    parser.add_argument("--image-demos", type=int, default=120, help="MG episodes of the image-store benchmark (0: skip it)")
     parser.add_argument("--image-scale", type=int, default=4, help="the larger image store, as a multiple")
     parser.add_argument("--from-results", type=Path, help="rewrite the report from a results.json, measuring nothing")
     args = parser.parse_args()
@@ -104,9 +104,10 @@ def main() -> None:
     from benchmarks.bench_convert import bench_convert
 
     results["convert"] = bench_convert([args.workdir / "relabel" / "data" / "lift_mg.hdf5"], args.workdir)
-    from benchmarks.bench_images import bench_images
+    if args.image_demos > 0:
+        from benchmarks.bench_images import bench_images
 
-    results["images"] = bench_images(args.workdir / "images", args.image_demos, args.image_scale)
+        results["images"] = bench_images(args.workdir / "images", args.image_demos, args.image_scale)
     results["sampler"] = bench_sampler()
     results["train"] = bench_train()
     try:
