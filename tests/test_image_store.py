@@ -133,6 +133,14 @@ def test_relabel_rewrites_only_the_steps_part(image_store, generated, tmp_path):
     assert got.num_rows == want.num_rows > 0
     for c in cols:
         np.testing.assert_array_equal(got[c].to_numpy(), want[c].to_numpy())
+    from dtdata.pipelines.quality import QualityConfig
+    from dtdata.pipelines.quality import run as quality
+    from dtdata.pipelines.select import SelectConfig
+    from dtdata.pipelines.select import run as select
+
+    quality(QualityConfig(store))
+    select(SelectConfig(store, top=0.5, name="top50"))
+    assert _stat(store / FRAMES) == frames_before  # nor do quality and selections
     back = export(ExportConfig(store, out=tmp_path / "back.hdf5")).path  # frames still beside the new steps part
     with h5py.File(back, "r") as h5:
         assert h5["data/demo_0/obs/agentview_image"].shape[1:] == (84, 84, 3)
