@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
-from dtdata.io.layout import GroupCache, beside, frames_columns, from_blob, row_group_bounds
+from dtdata.io.layout import frames_columns, iter_file_steps
 
 log = logging.getLogger(__name__)
 
@@ -209,41 +209,10 @@ class Store:
                         episodes: Sequence[int] | None = None) -> Iterator[pa.Table]:
         """One file's steps in order, in tables of whole episodes, the named columns from wherever they live.
 
-        Holds at most one row group of each part (of the columns asked for): the tables are cut at every
-        row-group boundary of either part, and both parts cut only between episodes.
+        Holds at most one row group of each part (of the columns asked for): see `layout.iter_file_steps`.
         """
-        light = pq.ParquetFile(self.path / entry["part"])
-        heavy_all = frames_columns(entry)
-        if columns is None:
-            columns = [c for c in light.schema_arrow.names if c not in S.STEP_KEY_COLUMNS] + heavy_all
-        want = list(dict.fromkeys(c for c in columns if c not in S.STEP_KEY_COLUMNS))
-        heavy_cols = [c for c in want if c in heavy_all]
-        light_cols = [S.EPISODE, S.STEP, *(c for c in want if c not in heavy_all)]
-        frames = pq.ParquetFile(self.path / entry["frames"]["part"]) if heavy_cols else None
-        specs = self.column_specs(entry["part"].split("/", 1)[0]) if heavy_cols else {}
-        cuts = row_group_bounds(light)
-        if frames is not None:
-            fcuts = row_group_bounds(frames)
-            if fcuts[-1] != cuts[-1]:
-                raise StoreError(f"frames part has {fcuts[-1]} rows, its steps part {cuts[-1]}",
-                                 file=self.path / entry["frames"]["part"])
-            cuts = sorted(set(cuts) | set(fcuts))
-        mask = None
-        if episodes is not None:
-            ids = light.read(columns=[S.EPISODE])[S.EPISODE]
-            mask = pc.is_in(ids, value_set=pa.array(np.asarray(episodes, dtype=np.int64))).combine_chunks()
-        light_rows, frame_rows = GroupCache(light, light_cols), GroupCache(frames, [S.EPISODE, *heavy_cols])
-        for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
-            keep = mask.slice(lo, hi - lo) if mask is not None else None
-            if keep is not None and not pc.any(keep).as_py():
-                continue
-            table = light_rows.rows(lo, hi)
-            if frames is not None:
-                heavy = frame_rows.rows(lo, hi)
-                heavy = pa.table([heavy[S.EPISODE], *(from_blob(heavy[c], specs[c].arrow_type) for c in heavy_cols)],
-                                 names=[S.EPISODE, *heavy_cols])
-                table = beside(table, heavy, self.path / entry["frames"]["part"])
-            yield (table if keep is None else table.filter(keep)).select([S.EPISODE, S.STEP, *want])
+        specs = self.column_specs(entry["part"].split("/", 1)[0]) if frames_columns(entry) else {}
+        yield from iter_file_steps(self.path, entry, specs, columns, episodes)
 
     def _entry_of(self, part: str) -> dict[str, Any] | None:
         for tm in self.manifest["tasks"].values():
