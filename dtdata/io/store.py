@@ -25,6 +25,7 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io.layout import frames_columns, iter_file_steps
 
 log = logging.getLogger(__name__)
 
@@ -166,26 +167,59 @@ class Store:
         episodes: Sequence[int] | None = None,
         sources: Sequence[str] | None = None,
     ) -> pa.Table:
-        """Steps of a task: only the named columns (plus episode and step), only the named episodes."""
+        """Steps of a task: only the named columns (plus episode and step), only the named episodes.
+
+        Any column may be named, heavy ones too: they are read from the frames parts and put beside the
+        light columns row for row.
+        """
         import pyarrow.dataset as ds
 
         schema = self.steps_schema(task)
         missing = [c for c in columns if c not in schema.names]
         if missing:
             raise StoreError(f"has no steps column {missing[0]!r}", file=self.path / task, field=missing[0])
-        paths = [str(p) for p in self.part_paths(task, sources)]
+        entries = self.files(task, sources)
         cols = list(dict.fromkeys([S.EPISODE, S.STEP, *columns]))
-        if not paths:
+        if not entries:
             return schema.empty_table().select(cols)
+        if any(set(cols) & set(frames_columns(e)) for e in entries):
+            tables = [t for e in entries for t in self.iter_file_steps(e, cols[2:], episodes=episodes)]
+            return pa.concat_tables(tables) if tables else schema.empty_table().select(cols)
+        paths = [str(self.path / e["part"]) for e in entries]
         dataset = ds.dataset(paths, schema=schema, format="parquet")
         filt = pc.field(S.EPISODE).isin(pa.array(np.asarray(episodes, dtype=np.int64))) if episodes is not None else None
         return dataset.to_table(columns=cols, filter=filt)
 
     def iter_part_row_groups(self, part: str | Path, columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
-        """A part file's row groups in order; each holds whole episodes."""
+        """A file's steps in order, given its steps part; each table holds whole episodes.
+
+        Light columns only: the steps part's row groups, one table each. With heavy columns (or all columns,
+        `columns=None`, of a file with frames): `iter_file_steps`.
+        """
+        entry = self._entry_of(str(part))
+        heavy = frames_columns(entry) if entry is not None else []
+        if heavy and (columns is None or set(columns) & set(heavy)):
+            yield from self.iter_file_steps(entry, columns)
+            return
         pf = pq.ParquetFile(self.path / part)
         for i in range(pf.num_row_groups):
             yield pf.read_row_group(i, columns=list(columns) if columns else None)
+
+    def iter_file_steps(self, entry: dict[str, Any], columns: Sequence[str] | None = None, *,
+                        episodes: Sequence[int] | None = None) -> Iterator[pa.Table]:
+        """One file's steps in order, in tables of whole episodes, the named columns from wherever they live.
+
+        Holds at most one row group of each part (of the columns asked for): see `layout.iter_file_steps`.
+        """
+        specs = self.column_specs(entry["part"].split("/", 1)[0]) if frames_columns(entry) else {}
+        yield from iter_file_steps(self.path, entry, specs, columns, episodes)
+
+    def _entry_of(self, part: str) -> dict[str, Any] | None:
+        for tm in self.manifest["tasks"].values():
+            for entry in tm["files"]:
+                if entry["part"] == part:
+                    return entry
+        return None
 
     # --- writing ---------------------------------------------------------------------------------------
 

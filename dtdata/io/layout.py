@@ -1,0 +1,172 @@
+"""How a file's steps lie on disk: light columns in its steps part, heavy ones (camera frames) in its frames part.
+
+Both parts hold the same rows in the same order, keyed by `episode` and `step`; each cuts its row groups
+between episodes only, at most `ROW_GROUP_BYTES` each (unless one episode alone is larger). Readers put the
+two side by side row for row; relabel, quality and selections touch only the steps part.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from dtdata import schemas as S
+from dtdata.errors import StoreError
+
+
+def frames_columns(entry: dict[str, Any]) -> list[str]:
+    """The heavy columns of a file, held in its frames part (none in a store of format 1)."""
+    frames = entry.get("frames")
+    return list(frames["columns"]) if frames else []
+
+
+def row_group_bounds(pf: pq.ParquetFile) -> list[int]:
+    """Row offsets where the row groups of a Parquet file start, and its row count last."""
+    sizes = [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
+    return np.concatenate([[0], np.cumsum(sizes, dtype=np.int64)]).tolist()
+
+
+class GroupCache:
+    """Rows [lo, hi) of a Parquet file that lie in one row group, reading each row group once, in order."""
+
+    def __init__(self, pf: pq.ParquetFile | None, columns: list[str]) -> None:
+        self.pf, self.columns = pf, columns
+        self.bounds = row_group_bounds(pf) if pf is not None else [0]
+        self.index, self.table = -1, None
+
+    def rows(self, lo: int, hi: int) -> pa.Table:
+        i = bisect.bisect_right(self.bounds, lo) - 1
+        if i != self.index:
+            self.index, self.table = i, None  # drop the old group before reading the next
+            self.table = self.pf.read_row_group(i, columns=self.columns)
+        return self.table.slice(lo - self.bounds[i], hi - lo)
+
+
+def beside(light: pa.Table, heavy: pa.Table, where: Path) -> pa.Table:
+    """Heavy columns put beside the light ones, after checking that the rows are the same episodes."""
+    if not light[S.EPISODE].equals(heavy[S.EPISODE]):
+        raise StoreError("frames part is not aligned with its steps part (episode ids differ)", file=where,
+                         field=S.EPISODE)
+    for name in heavy.column_names[1:]:
+        light = light.append_column(heavy.schema.field(name), heavy[name])
+    return light
+
+
+def iter_file_steps(root: Path, entry: dict[str, Any], specs: dict[str, S.ColumnSpec],
+                    columns: Sequence[str] | None = None,
+                    episodes: Sequence[int] | None = None) -> Iterator[pa.Table]:
+    """One file's steps in order, in tables of whole episodes, the named columns from wherever they live.
+
+    Holds at most one row group of each part (of the columns asked for): the tables are cut at every
+    row-group boundary of either part, and both parts cut only between episodes.
+    """
+    light = pq.ParquetFile(root / entry["part"])
+    heavy_all = frames_columns(entry)
+    if columns is None:
+        columns = [c for c in light.schema_arrow.names if c not in S.STEP_KEY_COLUMNS] + heavy_all
+    want = list(dict.fromkeys(c for c in columns if c not in S.STEP_KEY_COLUMNS))
+    heavy_cols = [c for c in want if c in heavy_all]
+    light_cols = [S.EPISODE, S.STEP, *(c for c in want if c not in heavy_all)]
+    frames = pq.ParquetFile(root / entry["frames"]["part"]) if heavy_cols else None
+    cuts = row_group_bounds(light)
+    if frames is not None:
+        fcuts = row_group_bounds(frames)
+        if fcuts[-1] != cuts[-1]:
+            raise StoreError(f"frames part has {fcuts[-1]} rows, its steps part {cuts[-1]}",
+                             file=root / entry["frames"]["part"])
+        cuts = sorted(set(cuts) | set(fcuts))
+    mask = None
+    if episodes is not None:
+        ids = light.read(columns=[S.EPISODE])[S.EPISODE]
+        mask = pc.is_in(ids, value_set=pa.array(np.asarray(episodes, dtype=np.int64))).combine_chunks()
+    light_rows, frame_rows = GroupCache(light, light_cols), GroupCache(frames, [S.EPISODE, *heavy_cols])
+    for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
+        keep = mask.slice(lo, hi - lo) if mask is not None else None
+        if keep is not None and not pc.any(keep).as_py():
+            continue
+        table = light_rows.rows(lo, hi)
+        if frames is not None:
+            heavy = frame_rows.rows(lo, hi)
+            heavy = pa.table([heavy[S.EPISODE], *(from_blob(heavy[c], specs[c].arrow_type) for c in heavy_cols)],
+                             names=[S.EPISODE, *heavy_cols])
+            table = beside(table, heavy, root / entry["frames"]["part"])
+        yield (table if keep is None else table.filter(keep)).select([S.EPISODE, S.STEP, *want])
+
+
+def to_blob(col: pa.ChunkedArray | pa.Array, nbytes: int) -> pa.Array:
+    """A heavy column as the frames part holds it: each step's values as one fixed-size binary of `nbytes`.
+
+    (Parquet has no 8-bit integers and gives every list element its own levels: a list of uint8 pixels is
+    written and read about ten times slower than the same bytes as one value per step.)
+    """
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) and col.num_chunks != 1 else col
+    arr = arr.chunk(0) if isinstance(arr, pa.ChunkedArray) else arr
+    width = arr.type.list_size
+    values = arr.values.slice(arr.offset * width, len(arr) * width).to_numpy(zero_copy_only=True)  # no copy
+    return pa.FixedSizeBinaryArray.from_buffers(pa.binary(nbytes), len(arr), [None, pa.py_buffer(values)])
+
+
+def from_blob(col: pa.ChunkedArray, list_type: pa.DataType) -> pa.ChunkedArray:
+    """A frames-part column back to the steps column's type (a fixed-size list of the recorded dtype), zero-copy."""
+    width, value_type = list_type.list_size, list_type.value_type
+    chunks = []
+    for chunk in col.chunks:
+        data = chunk.buffers()[1]
+        nbytes = chunk.type.byte_width
+        data = data.slice(chunk.offset * nbytes, len(chunk) * nbytes)
+        values = pa.Array.from_buffers(value_type, len(chunk) * width, [None, data])
+        chunks.append(pa.FixedSizeListArray.from_arrays(values, width))
+    return pa.chunked_array(chunks, type=list_type)
+
+
+class GroupWriter:
+    """Writes whole episodes to one Parquet file in row groups bounded in bytes (in memory) and rows.
+
+    A row group closes before the episode that would take it past `max_bytes`, and after the episode that
+    reaches `max_rows`; one episode larger than `max_bytes` is a row group of its own (episodes are never split).
+    """
+
+    def __init__(self, path: Path, schema: pa.Schema, *, max_bytes: int, max_rows: int, **options: Any) -> None:
+        self.path, self.schema, self.max_bytes, self.max_rows = path, schema, max_bytes, max_rows
+        self.options = options
+        self.writer: pq.ParquetWriter | None = None
+        self.batch: list[pa.Table] = []
+        self.rows = self.bytes = 0
+
+    def add(self, episode: pa.Table) -> None:
+        if self.batch and self.bytes + episode.nbytes > self.max_bytes:
+            self.flush()
+        self.batch.append(episode)
+        self.rows += episode.num_rows
+        self.bytes += episode.nbytes
+        if self.rows >= self.max_rows or self.bytes >= self.max_bytes:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.batch:
+            return
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.path, self.schema, compression="zstd", **self.options)
+        table = pa.concat_tables(self.batch)
+        self.batch, self.rows, self.bytes = [], 0, 0
+        self.writer.write_table(table, row_group_size=max(1, table.num_rows))
+
+    def close(self) -> None:
+        """Flush what is left and close the file (an empty file with the schema when nothing was added)."""
+        self.flush()
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.path, self.schema, compression="zstd", **self.options)
+        self.writer.close()
+
+    def discard(self) -> None:
+        """Close without writing what is left (the command failed; its staging folder goes)."""
+        self.batch = []
+        if self.writer is not None:
+            self.writer.close()
