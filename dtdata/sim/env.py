@@ -47,6 +47,15 @@ _PART_KEYS: dict[str, set[str]] = {
 _PART_KEYS["OSC_POSITION"] = _PART_KEYS["OSC_POSE"]
 _COMPOSITE_TYPES = {"BASIC", "HYBRID_MOBILE_BASE", "WHOLE_BODY_IK", "WHOLE_BODY_MINK_IK"}
 
+#: robomimic's re-releases of its datasets for robosuite 1.5 (robomimic v0.5's download registry)
+V15_RELEASES = "robomimic's v1.5 files (demo_v15.hdf5, low_dim_v15.hdf5, ...; huggingface.co/datasets/robomimic/robomimic_datasets)"
+
+# What a model XML recorded by robosuite 1.4 has and 1.5's task code cannot use: mount meshes under
+# models/assets/mounts/ (1.5: bases/) and the gripper site gripper0_grip_site (1.5: gripper0_right_grip_site).
+_V14_MARKERS = (("/mounts/meshes/", "mount meshes under mounts/"), ('"gripper0_grip_site"', "site gripper0_grip_site"))
+
+_warned_versions: set[tuple[str, str]] = set()
+
 _MODEL_CACHE_SIZE = 8
 _model_cache: OrderedDict[str, Any] = OrderedDict()  # sha256 of processed XML -> compiled mujoco.MjModel
 
@@ -118,6 +127,9 @@ def translate_controller_config(cfg: dict[str, Any]) -> tuple[dict[str, Any], li
 
 def _env_kwargs(env_args: dict[str, Any]) -> dict[str, Any]:
     kwargs = copy.deepcopy(env_args.get("env_kwargs", {}))
+    # files from robomimic's convert_robosuite.py repeat env_name here; robomimic's create_env_from_metadata
+    # overrides it with the top-level one, and so does dtdata (passing both would be a TypeError)
+    kwargs.pop("env_name", None)
     configs = kwargs.get("controller_configs")
     if configs is not None:
         many = isinstance(configs, list)
@@ -170,6 +182,7 @@ def make_env(
     if env_name not in robosuite.ALL_ENVIRONMENTS:
         raise SimulationError(f"robosuite has no environment {env_name!r}", field="env_args.env_name")
     _quiet_robosuite()
+    warn_version(env_args)
     kwargs = _env_kwargs(env_args)
     kwargs.update(has_renderer=False, ignore_done=True, use_camera_obs=False)
     if render:
@@ -190,6 +203,38 @@ def make_env(
     return env
 
 
+def warn_version(env_args: dict[str, Any]) -> None:
+    """One warning per process and recorded version when the file was recorded by another robosuite."""
+    import robosuite
+
+    recorded, installed = env_args.get("env_version"), robosuite.__version__
+    if recorded is None or str(recorded) == installed or (str(recorded), installed) in _warned_versions:
+        return
+    _warned_versions.add((str(recorded), installed))
+    log.warning(
+        "env_args record robosuite %s, this is robosuite %s: controllers and task code may differ "
+        "(policies can score zero on such a mismatch)", recorded, installed,
+    )
+
+
+def check_model_version(xml: str) -> None:
+    """SimulationError if `xml` was recorded by robosuite 1.4, whose models robosuite 1.5 cannot replay."""
+    found = [what for marker, what in _V14_MARKERS if marker in xml]
+    if found:
+        raise SimulationError(
+            f"was recorded by robosuite 1.4 ({', '.join(found)}); robosuite "
+            f"{_installed_version()} cannot replay it. Replay needs {V15_RELEASES}; convert and export "
+            "keep this file as it is",
+            field="model_file",
+        )
+
+
+def _installed_version() -> str:
+    import robosuite
+
+    return str(robosuite.__version__)
+
+
 def render_frame(env: Any, camera: str = "agentview", size: int = 84) -> np.ndarray:
     """An upright (size, size, 3) uint8 frame of the current state; the env must be made with render=True."""
     if not getattr(env, "has_offscreen_renderer", False):
@@ -201,6 +246,7 @@ def edit_model_xml(env: Any, xml: str | bytes) -> str:
     """A recorded model_file with its robosuite asset paths rewritten for the local robosuite install."""
     if isinstance(xml, bytes | np.bytes_):
         xml = bytes(xml).decode()
+    check_model_version(xml)
     try:
         return env.edit_model_xml(xml)
     except Exception as exc:  # ElementTree raises its own ParseError, robosuite AttributeError on odd XML
