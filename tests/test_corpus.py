@@ -184,6 +184,18 @@ def _lengths(store, task):
     return [r["length"] for r in sorted(rows, key=lambda r: r["episode"])]
 
 
+def test_train_on_raw_demos_names_the_missing_obs(stores, tmp_path):
+    """convert_robosuite output holds no observations: training says so in one line, and writes nothing."""
+    store = tmp_path / "store"
+    shutil.copytree(stores["lift", "raw"], store)
+    result = runner.invoke(app, ["train", str(store), "--out", str(tmp_path / "run"), "--steps", "3",
+                                 "--eval-episodes", "0"])
+    assert result.exit_code == 2  # the obs keys asked for (the defaults) are not in the data
+    lines = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "'object'" in lines[0], result.output
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
 @pytest.mark.parametrize("task", TASKS)
 def test_inspect_renders_raw_demos(stores, tmp_path, task):
     from dtdata.pipelines.inspect import InspectConfig, run
