@@ -146,15 +146,20 @@ def test_dones_follow_robomimics_done_mode(corpus, stores, task, kind):
 
 
 @pytest.mark.parametrize("task", TASKS)
-def test_quality_of_expert_demos(stores, task):
+def test_quality_of_expert_demos(corpus, stores, task):
+    """Median returns equal those of robomimic's rewards (sparse: its --done_mode 2 file, dense: --shaped)."""
     from dtdata.pipelines.quality import QualityConfig, run
 
+    theirs = {"sparse": _robomimic(corpus[task]["ld_d2"]), "dense": _robomimic(corpus[task]["ld_d2_shaped"])}
     for kind in ("raw", "ld_d2"):
         result = run(QualityConfig(stores[task, kind]))
         rows = {q.reward: q for q in result.sources if q.task == task}
         assert set(rows) >= {"dense", "sparse", "semi-sparse"}
-        for q in rows.values():
+        for reward, rewards in theirs.items():
+            q = rows[reward]
             assert q.episodes == DEMOS[task] and q.success_rate == 1.0  # collected demos all succeed
+            assert q.mean_length == pytest.approx(np.mean([len(r) for r in rewards.values()]))
+            assert q.return_p50 == pytest.approx(np.median([r.sum() for r in rewards.values()]), abs=1e-9)
 
 
 @pytest.mark.parametrize("task,kind", [(t, k) for t in TASKS for k in TRAINED])
