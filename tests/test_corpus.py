@@ -270,3 +270,6 @@ def test_robosuite_14_models_stop_replay_with_a_pointer_to_v15_files(corpus, tmp
     assert len(lines) == 1, result.output
     assert "recorded by robosuite 1.4" in lines[0] and "v1.5" in lines[0] and "model_file" in lines[0]
     assert snapshot(store) == before
+    result = runner.invoke(app, ["inspect", str(store), "--render", "--save", str(tmp_path / "x.rrd")])
+    assert result.exit_code == 1 and "recorded by robosuite 1.4" in result.output
+    assert not (tmp_path / "x.rrd").exists()
