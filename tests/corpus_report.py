@@ -4,7 +4,8 @@
 
 Per file kind: export bit-exact; the largest reward difference on non-final steps and on the final step
 (sparse files: relabelled sparse vs robomimic's rewards; --shaped: dense); done disagreements on non-final
-steps; relabel's largest observation error per compared key (its obs mode, where fidelity records one).
+steps; relabel's largest observation error per compared key, and the observation semantics fidelity finds
+(where it records one) with robomimic's single-pass lag.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ def _column(store: Path, task: str, column: str) -> dict[str, np.ndarray]:
 
 def measure(task: str, kind: str, path: Path, reference: dict[str, Path], work: Path) -> dict[str, str]:
     from dtdata import schemas as S
+    from dtdata.io.store import Store
     from dtdata.pipelines.convert import ConvertConfig
     from dtdata.pipelines.convert import run as convert
     from dtdata.pipelines.export import ExportConfig
@@ -49,7 +51,10 @@ def measure(task: str, kind: str, path: Path, reference: dict[str, Path], work: 
     export(ExportConfig(store, work / f"{task}_{kind}_back.hdf5"))
     exact = not differences(path, work / f"{task}_{kind}_back.hdf5")
     summary = relabel(RelabelConfig(store)).tasks[0]
-    row = {"task": task, "kind": kind, "export": "bit-exact" if exact else "DIFFERS",
+    episodes = Store.open(store).episodes(task)
+    modes = sorted(set(episodes["fidelity.obs_mode"].to_list())) if "fidelity.obs_mode" in episodes.columns else []
+    lag = float(episodes["fidelity.obs_lag"].max()) if "fidelity.obs_lag" in episodes.columns else None
+    row = {"obs mode": ",".join(modes) + (f" (lag {lag:.2g})" if lag else ""),"task": task, "kind": kind, "export": "bit-exact" if exact else "DIFFERS",
            "obs err": " ".join(f"{k} {v:.1e}" for k, v in summary.max_obs_err.items()) or "-"}
     for reward, ref_kind in (("sparse", "ld_d2"), ("dense", "ld_d2_shaped")):
         ref = path if kind != "raw" else reference[ref_kind]
@@ -77,7 +82,7 @@ def main(out: Path) -> None:
         for task, kinds in corpus.items():
             for kind, path in kinds.items():
                 rows.append(measure(task, kind, path, kinds, Path(tmp)))
-    cols = ["task", "kind", "export", "sparse", "dense", "dones", "obs err"]
+    cols = ["task", "kind", "export", "sparse", "dense", "dones", "obs err", "obs mode"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:

@@ -54,7 +54,7 @@ V15_RELEASES = "robomimic's v1.5 files (demo_v15.hdf5, low_dim_v15.hdf5, ...; hu
 # models/assets/mounts/ (1.5: bases/) and the gripper site gripper0_grip_site (1.5: gripper0_right_grip_site).
 _V14_MARKERS = (("/mounts/meshes/", "mount meshes under mounts/"), ('"gripper0_grip_site"', "site gripper0_grip_site"))
 
-_warned_versions: set[tuple[str, str]] = set()
+_warned: set[str] = set()  # warnings already logged by this process
 
 _MODEL_CACHE_SIZE = 8
 _model_cache: OrderedDict[str, Any] = OrderedDict()  # sha256 of processed XML -> compiled mujoco.MjModel
@@ -137,7 +137,7 @@ def _env_kwargs(env_args: dict[str, Any]) -> dict[str, Any]:
         for cfg in configs if many else [configs]:
             new, ignored = translate_controller_config(cfg)
             if ignored:
-                log.warning("controller config %s: robosuite 1.5 ignores %s", cfg.get("type"), ", ".join(ignored))
+                _warn_once(f"controller config {cfg.get('type')}: robosuite 1.5 ignores {', '.join(ignored)}")
             translated.append(new)
         kwargs["controller_configs"] = translated if many else translated[0]
     return kwargs
@@ -208,13 +208,16 @@ def warn_version(env_args: dict[str, Any]) -> None:
     import robosuite
 
     recorded, installed = env_args.get("env_version"), robosuite.__version__
-    if recorded is None or str(recorded) == installed or (str(recorded), installed) in _warned_versions:
-        return
-    _warned_versions.add((str(recorded), installed))
-    log.warning(
-        "env_args record robosuite %s, this is robosuite %s: controllers and task code may differ "
-        "(policies can score zero on such a mismatch)", recorded, installed,
-    )
+    if recorded is not None and str(recorded) != installed:
+        _warn_once(f"env_args record robosuite {recorded}, this is robosuite {installed}: controllers and task "
+                   "code may differ (policies can score zero on such a mismatch)")
+
+
+def _warn_once(message: str) -> None:
+    """Log a warning the first time this process meets it: envs are built per worker and per episode batch."""
+    if message not in _warned:
+        _warned.add(message)
+        log.warning("%s", message)
 
 
 def check_model_version(xml: str) -> None:

@@ -113,6 +113,7 @@ def test_unknown_env_name():
 def test_make_env_with_old_controller_warns(lift_args, caplog):
     args = json.loads(json.dumps(lift_args))
     args["env_kwargs"]["controller_configs"] = OLD_OSC
+    E._warned.clear()  # logged once per process: an earlier test may have met it
     with caplog.at_level(logging.WARNING, logger="dtdata.sim.env"):
         env = E.make_env(args)
     assert any("control_delta, damping, damping_limits" in r.getMessage() for r in caplog.records)
