@@ -12,8 +12,8 @@ in robosuite 1.5.2 that module loads no input device at import), then, with robo
     image        dataset_states_to_obs.py --done_mode 2 --camera_names agentview robot0_eye_in_hand, 84x84
                  on a collection of one demo (rendering costs ~70 ms a frame a camera on CPU; `--n 1` would
                  keep masks naming demos the file lacks, which dtdata rejects as inconsistent)
-    pre15        ld_d2 with the env_args of a robosuite 1.4 recording: a flat OSC_POSE controller config,
-                 env_version 1.4.1 (robomimic itself cannot build this env under robosuite 1.5)
+    pre15        ld_d2 with the env_args of a robosuite 1.4 recording: robomimic v0.3's env_kwargs with a flat
+                 OSC_POSE controller config, env_version 1.4.1 (robomimic itself cannot build this env under robosuite 1.5)
 
 Everything runs in one subprocess (`python -m tests.corpus OUT`), with robomimic's unused imports stubbed
 (tests.robomimic_oracle), so robosuite and robomimic are imported once. `corpus.json` in OUT maps
@@ -47,6 +47,13 @@ LOW_DIM = {
 IMAGE_ARGS = ["--done_mode", "2", "--camera_names", "agentview", "robot0_eye_in_hand",
               "--camera_height", "84", "--camera_width", "84"]
 KINDS = ("raw", *LOW_DIM, "image", "pre15")
+
+#: env_kwargs as robomimic's files for robosuite 1.2-1.4 record them (EnvRobosuite.serialize of robomimic v0.3)
+PRE15_ENV_KWARGS = {
+    "has_renderer": False, "has_offscreen_renderer": False, "ignore_done": True, "use_object_obs": True,
+    "use_camera_obs": False, "control_freq": 20, "robots": ["Panda"], "camera_depths": False,
+    "camera_heights": 84, "camera_widths": 84,
+}
 
 #: the controller config robomimic's robosuite 1.4 files carry (robomimic v0.3 env_args, OSC_POSE defaults)
 FLAT_OSC_POSE = {
@@ -137,7 +144,8 @@ def pre15_copy(src: Path, dst: Path) -> None:
     with h5py.File(dst, "a") as f:
         env_args = json.loads(f["data"].attrs["env_args"])
         env_args["env_version"] = "1.4.1"
-        env_args["env_kwargs"]["controller_configs"] = copy.deepcopy(FLAT_OSC_POSE)
+        env_args["env_kwargs"] = {**PRE15_ENV_KWARGS, "controller_configs": copy.deepcopy(FLAT_OSC_POSE),
+                                  "reward_shaping": env_args["env_kwargs"].get("reward_shaping", False)}
         f["data"].attrs["env_args"] = json.dumps(env_args, indent=4)
 
 
