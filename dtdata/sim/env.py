@@ -2,7 +2,8 @@
 
 Owns: the task table, the env_args dtdata writes, translating pre-1.5 controller configs, building an env,
 loading a recorded model XML (with a small cache of compiled models), setting a flattened state, reading
-robomimic's low-dim observations, and stepping the last recorded action to get the unstored final state.
+robomimic's low-dim observations in either semantics (`OBS_MODES`), and stepping the last recorded action to
+get the unstored final state.
 
 robosuite and MuJoCo are imported inside the functions: importing this module costs nothing.
 """
@@ -272,17 +273,33 @@ def get_state(env: Any) -> np.ndarray:
     return np.array(env.sim.get_state().flatten())
 
 
-def observe(env: Any) -> dict[str, np.ndarray]:
-    """robomimic's low-dim observation of the current (forwarded) state.
+#: observation semantics. `fresh`: every entry describes the current state (two forced passes). `robomimic`:
+#: what robomimic's dataset_states_to_obs.py records, one forced pass per state after reset_to, so sensors
+#: that read values registered after them (PickPlace's object-to-eef pose reads the object pose) carry the
+#: previous state's values; the first state's read the state robosuite's reset leaves after a model load.
+OBS_MODES = ("fresh", "robomimic")
+
+
+def check_obs_mode(mode: str) -> str:
+    if mode not in OBS_MODES:
+        raise ConfigError(f"unknown observation mode {mode!r} (known: {', '.join(OBS_MODES)})", field="obs_mode")
+    return mode
+
+
+def observe(env: Any, mode: str = "fresh") -> dict[str, np.ndarray]:
+    """robomimic's low-dim observation of the current (forwarded) state, in `mode`'s semantics (OBS_MODES).
 
     `object` is robosuite's object-state; every robot key is kept except proprio-state. Some sensors read
-    other sensors' values from the observation cache (object-to-eef poses), which after a reset or restore is
-    empty or holds an older state: two forced passes make every entry describe the current state.
+    other sensors' values from the observation cache (object-to-eef poses): in `fresh` mode two forced passes
+    make every entry describe the current state; in `robomimic` mode one pass leaves them as robomimic's
+    extraction reads them, from what the cache held (the previous state read, or `prime_observations`).
     `robot0_joint_acc` is MuJoCo's qacc and so depends on data.ctrl as well: robomimic extracts observations
     from freshly reset data (ctrl zero), and so does generate; after env.step it reflects the last torques.
     """
+    check_obs_mode(mode)
     env._update_observables(force=True)
-    env._update_observables(force=True)
+    if mode == "fresh":
+        env._update_observables(force=True)
     raw = env._get_observations()
     out: dict[str, np.ndarray] = {"object": np.array(raw["object-state"])}
     for robot in env.robots:
@@ -290,6 +307,56 @@ def observe(env: Any) -> dict[str, np.ndarray]:
         for key, value in raw.items():
             if key.startswith(prefix) and key not in out and not key.endswith("proprio-state"):
                 out[key] = np.array(value)
+    return out
+
+
+def prime_observations(env: Any) -> None:
+    """Fill the observation cache as robosuite's reset leaves it after a model load (robomimic's reset_to).
+
+    robosuite's deterministic reset puts the objects at the model's qpos0 and reads the observations once
+    into an emptied cache; robomimic's first recorded observation reads Can's object pose from there. The
+    current state is left as it was (set again and forwarded).
+    """
+    data = env.sim.data
+    saved = get_state(env)
+    data.qpos[:] = env.sim.model.qpos0
+    data.qvel[:] = 0.0
+    env.sim.forward()
+    env._obs_cache = {}
+    env._update_observables(force=True)
+    set_state(env, saved)
+
+
+def observation_cache(env: Any) -> dict[str, Any]:
+    """A copy of the observation cache, for `restore_observation_cache` after env.step overwrote it."""
+    return dict(env._obs_cache)
+
+
+def restore_observation_cache(env: Any, cache: dict[str, Any]) -> None:
+    env._obs_cache = dict(cache)
+
+
+def observe_fidelity(env: Any) -> dict[str, dict[str, np.ndarray]]:
+    """Only the observations fidelity compares (end-effector and object), in both OBS_MODES at once.
+
+    Object sensors read other sensors' values from the observation cache: the end-effector pose, and in
+    PickPlace the object pose and an inactive gripper-frame pose, both registered after the sensors that read
+    them. One pass over the eef and object sensors in robosuite's order (inactive ones included) gives
+    robomimic's single-pass values; a second pass over the object sensors gives the fresh ones (one pass left
+    Can's object-to-eef values off by up to 0.87 from the current state).
+    """
+    obs = env._observables
+    pf = env.robots[0].robot_model.naming_prefix
+    eef = [n for n in obs if n.startswith(pf) and "eef" in n]
+    objects = [n for n, o in obs.items() if o.modality == "object"]
+    active = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for mode, names in (("robomimic", eef + objects), ("fresh", objects)):
+        for name in names:
+            obs[name].update(timestep=env.model_timestep, obs_cache=env._obs_cache, force=True)
+        out[mode] = {"robot0_eef_pos": np.array(obs[f"{pf}eef_pos"].obs)}
+        if active:
+            out[mode]["object"] = np.concatenate([np.atleast_1d(np.array(obs[n].obs)) for n in active])
     return out
 
 
@@ -303,6 +370,17 @@ def read_signals(env: Any, *, dense: bool = True) -> tuple[bool, float | None]:
     env.reward_shaping = True
     try:
         return success, float(env.reward(None))
+    finally:
+        env.reward_shaping = shaping
+
+
+def read_reward(env: Any, *, shaped: bool) -> float:
+    """robosuite's reward of the current, forwarded state with reward shaping on or off (robomimic's
+    get_reward() in an env made with reward_shaping=`shaped`)."""
+    shaping = env.reward_shaping
+    env.reward_shaping = shaped
+    try:
+        return float(env.reward(None))
     finally:
         env.reward_shaping = shaping
 

@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 #: (compared up to sign: q and -q are the same rotation)
 FIDELITY_KEYS = ("robot0_eef_pos", "object")
 OBJECT_QUATERNIONS = {"lift": [slice(3, 7)], "can": [slice(3, 7), slice(10, 14)]}
+OBS_TOL = 1e-3  # recorded obs further than this from both semantics: the replay diverged from the recording
 
 
 @dataclass(frozen=True)
@@ -88,10 +89,13 @@ class Replayer:
         want_dense = "dense" in self.signals
         success = np.zeros(n, dtype=bool)
         dense = np.zeros(n, dtype=np.float64) if want_dense else None
-        obs_err = {k: 0.0 for k in ep.recorded_obs} if self.fidelity else {}
+        check = self.fidelity and bool(ep.recorded_obs)
+        obs_err = {m: {k: 0.0 for k in ep.recorded_obs} for m in E.OBS_MODES}
+        if check:
+            E.prime_observations(self.env)  # robomimic's first read sees the cache a model load leaves
         for k in range(n):
             E.set_state(self.env, ep.states[k])
-            if obs_err:
+            if check:
                 self._compare_obs(ep, k, obs_err)
             if k > 0:
                 self._signals_at(k - 1, success, dense)
@@ -105,54 +109,55 @@ class Replayer:
         signals = {"success": success}
         if dense is not None:
             signals["dense"] = dense
-        return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err))
+        return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err if check else None))
 
     def _signals_at(self, t: int, success: np.ndarray, dense: np.ndarray | None) -> None:
         success[t], value = E.read_signals(self.env, dense=dense is not None)
         if dense is not None:
             dense[t] = value
 
-    def _compare_obs(self, ep: EpisodeInput, k: int, err: dict[str, float]) -> None:
-        now = observe_fidelity(self.env)
-        for key, rec in ep.recorded_obs.items():
-            a, b = np.asarray(now[key], np.float64), np.asarray(rec[k], np.float64)
-            d = np.abs(a - b)
-            if key == "object":
-                for sl in OBJECT_QUATERNIONS.get(self.task, []):
-                    d[sl] = np.minimum(d[sl], np.abs(a[sl] + b[sl]))
-            err[key] = max(err[key], float(d.max()))
+    def _compare_obs(self, ep: EpisodeInput, k: int, err: dict[str, dict[str, float]]) -> None:
+        for mode, now in E.observe_fidelity(self.env).items():
+            for key, rec in ep.recorded_obs.items():
+                a, b = np.asarray(now[key], np.float64), np.asarray(rec[k], np.float64)
+                d = np.abs(a - b)
+                if key == "object":
+                    for sl in OBJECT_QUATERNIONS.get(self.task, []):
+                        d[sl] = np.minimum(d[sl], np.abs(a[sl] + b[sl]))
+                err[mode][key] = max(err[mode][key], float(d.max()))
 
-    def _fidelity(self, ep: EpisodeInput, success: np.ndarray, obs_err: dict[str, float]) -> dict[str, Any]:
-        out: dict[str, Any] = {f"obs_err.{k}": v for k, v in obs_err.items()}
+    def _fidelity(self, ep: EpisodeInput, success: np.ndarray,
+                  obs_err: dict[str, dict[str, float]] | None) -> dict[str, Any]:
+        out: dict[str, Any] = classify_obs(obs_err) if obs_err is not None else {}
+        last = success.shape[0] - 1
         if ep.recorded_reward is not None:
-            recorded = np.asarray(ep.recorded_reward) >= 1.0 - 1e-9
-            out["reward_mismatch"] = int(np.count_nonzero(recorded != success))
+            wrong = (np.asarray(ep.recorded_reward) >= 1.0 - 1e-9) != success
+            out["reward_mismatch"] = int(np.count_nonzero(wrong[:last]))
+            # robomimic's extraction steps the last action without bringing the controller up to date with the
+            # restored state, so its last reward can disagree with the true s_N: counted apart, never flagged
+            out["final_reward_mismatch"] = int(wrong[last])
         if ep.recorded_done is not None:
             done = np.asarray(ep.recorded_done).astype(bool)
-            allowed = success.copy()
-            allowed[-1] = True  # robomimic's human datasets also mark the last step done
-            out["done_mismatch"] = int(np.count_nonzero(done & ~allowed))
+            # any done is allowed on the last step (robomimic's done modes 1 and 2 mark it), otherwise only
+            # on a success
+            out["done_mismatch"] = int(np.count_nonzero((done & ~success)[:last]))
         return out
 
 
-def observe_fidelity(env: Any) -> dict[str, np.ndarray]:
-    """Only the observations fidelity compares (end-effector and object), for the current forwarded state.
+def classify_obs(err: dict[str, dict[str, float]], tol: float = OBS_TOL) -> dict[str, Any]:
+    """Which semantics the recorded observations follow, and the error against it, from the per-mode errors.
 
-    Object sensors read other sensors' values from the observation cache: the end-effector pose, and in
-    PickPlace the object pose and an inactive gripper-frame pose, both registered after the sensors that read
-    them. So eef sensors update first and object sensors twice, inactive ones included: one pass in
-    robosuite's order left Can's object-to-eef values off by up to 0.87.
+    `obs_mode` is the mode (sim.env.OBS_MODES) with the smaller worst error, `robomimic` on a tie (on Lift
+    the two coincide), or `diverged` when even that one is over `tol`; `obs_err.<key>` is the error against
+    the closer mode; `obs_lag` is how far the recorded values stand from the current state's own when the
+    file follows robomimic's single pass (on robomimic's Can files: its lagging object-to-eef reads, not a
+    fault of the file), else 0.
     """
-    obs = env._observables
-    pf = env.robots[0].robot_model.naming_prefix
-    eef = [n for n in obs if n.startswith(pf) and "eef" in n]
-    objects = [n for n, o in obs.items() if o.modality == "object"]
-    for name in eef + objects + objects:  # objects twice: some read sensors registered after them
-        obs[name].update(timestep=env.model_timestep, obs_cache=env._obs_cache, force=True)
-    objects = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
-    out = {"robot0_eef_pos": np.array(obs[f"{pf}eef_pos"].obs)}
-    if objects:
-        out["object"] = np.concatenate([np.atleast_1d(np.array(obs[n].obs)) for n in objects])
+    worst = {m: max(e.values(), default=0.0) for m, e in err.items()}
+    mode = min(("robomimic", "fresh"), key=lambda m: worst[m])
+    out: dict[str, Any] = {"obs_mode": mode if worst[mode] <= tol else "diverged"}
+    out.update({f"obs_err.{k}": v for k, v in err[mode].items()})
+    out["obs_lag"] = worst["fresh"] if mode == "robomimic" else 0.0
     return out
 
 
