@@ -7,12 +7,16 @@ One file per source, each as robomimic ships them:
   success only. `<task>_mg_dense.hdf5` holds the same episodes with shaped rewards.
 
 Each episode runs on the model compiled from its recorded `model_file`, so replaying a file's states through
-its own model reproduces its dynamics. `states[t]` precede `actions[t]`; `rewards` are what robosuite's
-step() returned (one physics substep stale, as in robomimic's files); `obs[t]` and `next_obs[t]` are
-robomimic's low-dim observations of the forwarded states[t] and s_{t+1}, extracted the way
-dataset_states_to_obs does (fresh sim data, zero ctrl). Each file holds `MODEL_VARIANTS` distinct models
-(Lift: cube sizes). Everything is seeded per episode, so a seed gives byte-identical files whatever the
-worker count.
+its own model reproduces its dynamics. `states[t]` precede `actions[t]`. Everything else is what robomimic's
+dataset_states_to_obs.py writes from those states (`extract`): `obs[t]` and `next_obs[t]` are its low-dim
+observations of states[t] and s_{t+1} in its single-pass semantics (sim.env OBS_MODES "robomimic": fresh
+sim data, zero ctrl, Can's lagging object-to-eef reads included); `rewards` are env.reward() of the forwarded
+s_{t+1} (sparse, or shaped as `--shaped` gives them in `*_mg_dense.hdf5`), dones its done mode 2 for PH and
+MH (success, or the last step) and 0 for MG (success only), and each demo carries its `camera_info` attribute.
+One difference, on the final step only: robomimic steps actions[N-1] from a restored states[N-1] with a stale
+controller; here s_N is the state the rollout reached, so that step's next_obs, reward and done are the true
+ones. Each file holds `MODEL_VARIANTS` distinct models (Lift: cube sizes). Everything is seeded per episode,
+so a seed gives byte-identical files whatever the worker count.
 """
 
 from __future__ import annotations
@@ -108,10 +112,11 @@ class Episode:
     model_file: str
     states: np.ndarray  # [N, 1+nq+nv] float64, before actions[t]
     actions: np.ndarray  # [N, 7] float64 in [-1, 1]
-    rewards: np.ndarray  # [N] float64, step() with reward_shaping False
-    rewards_dense: np.ndarray  # [N] float64, what step() returns with reward_shaping True
-    success: np.ndarray  # [N] bool, the task's check after actions[t], as step() saw it
     final_state: np.ndarray  # [1+nq+nv] the state after the last action, s_N
+    # what extract() reads from the states, as robomimic's dataset_states_to_obs.py does:
+    rewards: np.ndarray | None = None  # [N] float64, env.reward() at s_{t+1}, reward_shaping False
+    rewards_dense: np.ndarray | None = None  # [N] float64, the same with reward_shaping True (--shaped)
+    success: np.ndarray | None = None  # [N] bool, the task's check at s_{t+1}
     obs: dict[str, np.ndarray] = field(default_factory=dict)  # key -> [N+1, ...]: states[0..N-1] and s_N
     seconds: float = 0.0
 
@@ -250,57 +255,64 @@ class Recorder:
         env.reset()  # soft: fresh sim data, controllers and gripper; object placement and joint noise drawn
         sim.refresh_controllers(env)
         ep = rollout(env, spec, model_file)
-        ep.obs = extract_obs(env, np.concatenate([ep.states, ep.final_state[None]]))
+        extract(env, ep)
         ep.seconds = time.perf_counter() - started
         return ep
 
 
 def rollout(env: Any, spec: EpisodeSpec, model_file: str) -> Episode:
-    """Run `spec`'s policy from the env's current state until it stops; observations are left to extract_obs."""
+    """Run `spec`'s policy from the env's current state until it stops; what is read from states is extract's."""
     from dtdata.sim import env as sim
     from dtdata.sim import scripted
 
     code = _SOURCE_CODE[spec.source]
     policy = scripted.PickPolicy(spec.skill, np.random.default_rng([spec.seed, code, spec.index, 1]),
                                  scripted.task_geometry(env, spec.task))
-    states, actions, rewards, dense, success = [], [], [], [], []
+    states, actions = [], []
     first_success: int | None = None
     for t in range(spec.max_steps):
         states.append(sim.get_state(env))
         action = policy.act(*scripted.task_inputs(env, spec.task))
-        _, reward, _, _ = env.step(action)
-        env.reward_shaping = True  # the same stale state step() scored, scored as a dense env's step would
-        dense.append(float(env.reward(action)))
-        env.reward_shaping = False
+        env.step(action)
         actions.append(action)
-        rewards.append(float(reward))
-        success.append(bool(env._check_success()))
-        if success[-1] and first_success is None:
+        if first_success is None and env._check_success():
             first_success = t
         if first_success is not None and t - first_success >= spec.stop_after_success >= 0:
             break
-    return Episode(spec, model_file, np.array(states), np.array(actions, dtype=np.float64), np.array(rewards),
-                   np.array(dense), np.array(success), final_state=sim.get_state(env))
+    return Episode(spec, model_file, np.array(states), np.array(actions, dtype=np.float64),
+                   final_state=sim.get_state(env))
 
 
-def extract_obs(env: Any, states: np.ndarray) -> dict[str, np.ndarray]:
-    """Observations of each state, from freshly reset sim data (zero ctrl), as a replay of the file sees them."""
+def extract(env: Any, ep: Episode) -> None:
+    """Observations, rewards and success of every recorded state, as dataset_states_to_obs.py reads them.
+
+    From freshly reset sim data (zero ctrl) with the observation cache a model load leaves, each state is set
+    and forwarded and read once (sim.env OBS_MODES "robomimic"); the rewards are env.reward() of s_{t+1}, the
+    final one of the true s_N.
+    """
     from dtdata.sim import env as sim
 
+    states = np.concatenate([ep.states, ep.final_state[None]])
     env.sim.reset()
-    rows = []
-    for state in states:
+    sim.prime_observations(env)
+    rows, sparse, dense, success = [], [], [], []
+    for k, state in enumerate(states):
         sim.set_state(env, state)
-        rows.append(sim.observe(env))
-    return {key: np.stack([r[key] for r in rows]) for key in rows[0]}
+        rows.append(sim.observe(env, "robomimic"))
+        if k > 0:
+            sparse.append(sim.read_reward(env, shaped=False))
+            dense.append(sim.read_reward(env, shaped=True))
+            success.append(bool(env._check_success()))
+    ep.obs = {key: np.stack([r[key] for r in rows]) for key in rows[0]}
+    ep.rewards, ep.rewards_dense, ep.success = np.array(sparse), np.array(dense), np.array(success)
 
 
 def _demo(ep: Episode, name: str, dense: bool) -> Any:
     from dtdata.io.robomimic import Demo
 
     n = ep.actions.shape[0]
-    dones = ep.success.astype(np.int64)
-    if ep.spec.source != "mg":  # done_mode 2: success, or the end of a human recording
+    dones = ep.success.astype(np.int64)  # done_mode 0 (MG): success
+    if ep.spec.source != "mg":  # done_mode 2 (PH, MH): success, or the end of a human recording
         dones[-1] = 1
     datasets: dict[str, np.ndarray] = {
         "actions": ep.actions,
@@ -312,7 +324,9 @@ def _demo(ep: Episode, name: str, dense: bool) -> Any:
         datasets[f"obs/{key}"] = arr[:n]
     for key, arr in ep.obs.items():
         datasets[f"next_obs/{key}"] = arr[1:]
-    return Demo(name=name, attrs={"num_samples": np.int64(n), "model_file": ep.model_file}, datasets=datasets)
+    # camera_info: dataset_states_to_obs.py writes the cameras' intrinsics and extrinsics, {} without cameras
+    attrs = {"model_file": ep.model_file, "num_samples": np.int64(n), "camera_info": json.dumps({}, indent=4)}
+    return Demo(name=name, attrs=attrs, datasets=datasets)
 
 
 def _write(path: Path, env_args: dict, eps: list[Episode], source: str, dense: bool, seed: int) -> None:
