@@ -5,7 +5,8 @@
 Per file kind: export bit-exact; the largest reward difference on non-final steps and on the final step
 (sparse files: relabelled sparse vs robomimic's rewards; --shaped: dense); done disagreements on non-final
 steps; relabel's largest observation error per compared key, and the observation semantics fidelity finds
-(where it records one) with robomimic's single-pass lag.
+(where it records one) with robomimic's single-pass lag; and over every low-dim obs key, the largest error of
+a replay in each semantics (quaternions compared as stored: q and -q differ here).
 """
 
 from __future__ import annotations
@@ -33,6 +34,31 @@ def _column(store: Path, task: str, column: str) -> dict[str, np.ndarray]:
     ep = table.column("episode").to_numpy()
     values = np.asarray(table.column(column).to_numpy(zero_copy_only=False), dtype=np.float64)
     return {demo_of[e]: values[ep == e] for e in np.unique(ep)}
+
+
+def obs_errors(path: Path) -> dict[str, float]:
+    """Largest |replayed - recorded| over every low-dim obs key of every demo, replayed in each semantics
+    (sim.env OBS_MODES) from freshly loaded models, as dataset_states_to_obs.py reads them."""
+    import h5py
+
+    from dtdata.io.robomimic import RobomimicReader
+    from dtdata.sim import env as E
+
+    with RobomimicReader(path) as reader:
+        env = E.make_env(reader.meta.env_args)
+    worst: dict[str, float] = {}
+    with h5py.File(path, "r") as f:
+        for demo in f["data"].values():
+            keys = [k for k in demo["obs"] if not k.endswith("_image")]
+            for mode in E.OBS_MODES:
+                E.restore_model(env, demo.attrs["model_file"])
+                E.prime_observations(env)
+                for t, state in enumerate(demo["states"][()]):
+                    E.set_state(env, state)
+                    now = E.observe(env, mode)
+                    err = max(float(np.abs(now[k] - demo["obs"][k][t]).max()) for k in keys)
+                    worst[mode] = max(worst.get(mode, 0.0), err)
+    return worst
 
 
 def measure(task: str, kind: str, path: Path, reference: dict[str, Path], work: Path) -> dict[str, str]:
@@ -65,6 +91,8 @@ def measure(task: str, kind: str, path: Path, reference: dict[str, Path], work: 
         last = max(float(abs(ours[d][-1] - theirs[d][-1])) for d in theirs)
         steps = sum(len(r) - 1 for r in theirs.values())
         row[reward] = f"{mid:.1e} ({steps} steps) / final {last:.1e}"
+    if kind != "raw":
+        row["all obs keys"] = " ".join(f"{m} {v:.1e}" for m, v in obs_errors(path).items())
     if kind not in ("raw",):
         dones, success = _rewards(path, "dones"), _column(store, task, S.SUCCESS)
         bad = sum(int(np.count_nonzero(dones[d][:-1].astype(bool) != success[d][:-1].astype(bool)))
@@ -82,7 +110,7 @@ def main(out: Path) -> None:
         for task, kinds in corpus.items():
             for kind, path in kinds.items():
                 rows.append(measure(task, kind, path, kinds, Path(tmp)))
-    cols = ["task", "kind", "export", "sparse", "dense", "dones", "obs err", "obs mode"]
+    cols = ["task", "kind", "export", "sparse", "dense", "dones", "obs err", "obs mode", "all obs keys"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
