@@ -179,14 +179,15 @@ def test_train_evaluate_inspect(stores, tmp_path, task, kind):
     ev = evaluate(EvaluateConfig(run.run_dir, episodes=1, horizon=8, envs_per_worker=1))
     assert ev.episodes == 1 and ev.length_mean == 8 and np.isfinite(ev.return_mean)
     shown = inspect(InspectConfig(store, save=tmp_path / "store.rrd", max_episodes=2))
-    assert shown.steps == sum(r for r in _lengths(store, task)[:2]) and (tmp_path / "store.rrd").stat().st_size
+    lengths = _lengths(store, task)
+    assert len(shown.episodes) == min(2, len(lengths)) and shown.steps == sum(lengths[e] for e in shown.episodes)
+    assert (tmp_path / "store.rrd").stat().st_size
     shown = inspect(InspectConfig(run.run_dir, save=tmp_path / "run.rrd"))
     assert shown.kind == "run" and (tmp_path / "run.rrd").stat().st_size
 
 
 def _lengths(store, task):
-    rows = Store.open(store).episodes(task, ["episode", "length"]).to_dicts()
-    return [r["length"] for r in sorted(rows, key=lambda r: r["episode"])]
+    return {r["episode"]: r["length"] for r in Store.open(store).episodes(task, ["episode", "length"]).to_dicts()}
 
 
 def test_train_on_raw_demos_names_the_missing_obs(stores, tmp_path):
