@@ -127,31 +127,17 @@ def test_final_step_is_the_true_one(oracle_pairs, tmp_path):
     np.testing.assert_allclose(steps["reward"].to_numpy(), steps["reward.dense"].to_numpy(), rtol=0, atol=1e-9)
 
 
-def _convert_relabel(path: Path, store: Path, task: str, strict: float | None = None):
+def _convert_relabel(path: Path, store: Path, strict: float | None = None) -> Path:
     convert(ConvertConfig((path,), store, source="ph"))
     relabel(RelabelConfig(store, strict=strict))
-    return Store.open(store).episodes(task)
+    return store
 
 
-def test_robomimic_can_files_are_recognised_not_flagged(oracle_pairs, tmp_path):
-    """robomimic's Can files lag on the object-to-eef values: fidelity says so, and --strict 1e-6 passes."""
-    for kind in ("ph", "mg_dense"):
-        _, theirs = oracle_pairs["can", kind]
-        eps = _convert_relabel(theirs, tmp_path / kind, "can", strict=1e-6)
-        assert eps["fidelity.obs_mode"].to_list() == ["robomimic"] * eps.height
-        assert eps["fidelity.obs_err.object"].max() == 0.0
-        assert eps["fidelity.obs_lag"].min() > 1e-2  # the lag robomimic's single pass leaves
-        assert not eps["fidelity.diverged"].any()
-        assert eps["fidelity.reward_mismatch"].sum() == 0 and eps["fidelity.done_mismatch"].sum() == 0
-
-
-def test_fresh_files_are_recognised(oracle_pairs, tmp_path):
-    """The same Can states with every observation read in two passes (fresh): obs_mode fresh, no alarm."""
+def _fresh_copy(src: Path, path: Path) -> Path:
+    """`src` with every `object` observation read fresh (two passes) from its states."""
     from dtdata.sim import env as E
 
-    _, theirs = oracle_pairs["can", "ph"]
-    path = tmp_path / "fresh.hdf5"
-    shutil.copy(theirs, path)
+    shutil.copy(src, path)
     with h5py.File(path, "a") as f:
         env = E.make_env(json.loads(f["data"].attrs["env_args"]))
         for demo in f["data"]:
@@ -162,8 +148,37 @@ def test_fresh_files_are_recognised(oracle_pairs, tmp_path):
                 E.set_state(env, state)
                 fresh.append(E.observe(env, "fresh")["object"])
             g["obs/object"][...] = np.stack(fresh)
-    eps = _convert_relabel(path, tmp_path / "store", "can", strict=1e-6)
+    return path
+
+
+@pytest.fixture(scope="module")
+def can_stores(oracle_pairs, tmp_path_factory) -> dict[str, Path]:
+    """Relabelled stores of robomimic's Can PH extraction ("robomimic") and of its fresh copy ("fresh"),
+    both with --strict 1e-6: no false alarm on either."""
+    root = tmp_path_factory.mktemp("can_stores")
+    _, theirs = oracle_pairs["can", "ph"]
+    return {"robomimic": _convert_relabel(theirs, root / "robomimic", strict=1e-6),
+            "fresh": _convert_relabel(_fresh_copy(theirs, root / "fresh.hdf5"), root / "fresh", strict=1e-6)}
+
+
+def test_robomimic_can_files_are_recognised_not_flagged(oracle_pairs, can_stores, tmp_path):
+    """robomimic's Can files lag on the object-to-eef values: fidelity says so, and --strict 1e-6 passes."""
+    stores = {"ph": can_stores["robomimic"],
+              "mg_dense": _convert_relabel(oracle_pairs["can", "mg_dense"][1], tmp_path / "mg", strict=1e-6)}
+    for store in stores.values():
+        eps = Store.open(store).episodes("can")
+        assert eps["fidelity.obs_mode"].to_list() == ["robomimic"] * eps.height
+        assert eps["fidelity.obs_err.object"].max() == 0.0
+        assert eps["fidelity.obs_lag"].min() > 1e-2  # the lag robomimic's single pass leaves
+        assert not eps["fidelity.diverged"].any()
+        assert eps["fidelity.reward_mismatch"].sum() == 0 and eps["fidelity.done_mismatch"].sum() == 0
+
+
+def test_fresh_files_are_recognised(can_stores):
+    """The same Can states with every observation read in two passes (fresh): obs_mode fresh, no alarm."""
+    eps = Store.open(can_stores["fresh"]).episodes("can")
     assert eps["fidelity.obs_mode"].to_list() == ["fresh"] * eps.height
+    assert eps["fidelity.obs_err.object"].max() < 1e-6
     assert eps["fidelity.obs_lag"].max() == 0.0
 
 
@@ -190,3 +205,56 @@ def test_perturbed_state_is_caught(oracle_pairs, tmp_path):
     assert eps["fidelity.obs_mode"].to_list() == ["diverged"]
     assert eps["fidelity.diverged"].to_list() == [True]
     assert eps["fidelity.obs_err.object"][0] > 5e-3
+
+
+@pytest.mark.parametrize("mode", ["robomimic", "fresh"])
+def test_rollout_observations_follow_the_mode(mode):
+    """What evaluation feeds a policy equals what the mode's extraction reads from the rollout's own states
+    (robomimic: dataset_states_to_obs.py's single pass), not what env.step() returned."""
+    from dtdata.pipelines import _rollout as RO
+    from dtdata.sim import env as E
+
+    args = E.default_env_args("can", reward_shaping=True)
+    env = E.make_env(args, seed=0)
+    ep = RO.EpisodeRollout(seed=4, target_return=0.0)
+    obs = RO._begin(env, ep, mode)
+    rng = np.random.default_rng(0)
+    seen = []
+    for _ in range(12):
+        seen.append(obs)
+        obs = RO._step(env, ep, rng.uniform(-1, 1, 7), mode)
+    replay = E.make_env(args)
+    E.restore_model(replay, ep.model_xml, cache=False)
+    if mode == "robomimic":
+        E.prime_observations(replay)
+    for state, got in zip(ep.states, seen, strict=True):
+        E.set_state(replay, state)
+        want = E.observe(replay, mode)
+        for key in ("object", "robot0_eef_pos", "robot0_joint_pos"):
+            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
+def test_evaluation_uses_the_training_data_semantics(can_stores, tmp_path):
+    """evaluate reads the training sources' fidelity.obs_mode and records it in eval.json."""
+    from dtdata.pipelines import evaluate as EV
+    from dtdata.pipelines import train as T
+
+    for mode, store in can_stores.items():
+        copy = tmp_path / f"store_{mode}"
+        shutil.copytree(store, copy)
+        out = tmp_path / f"run_{mode}"
+        T.run(T.TrainPipelineConfig(inputs=(copy,), out=out, model="bc", steps=2, batch_size=8, warmup_steps=1,
+                                    device="cpu",
+                                    eval_episodes=0))
+        assert EV.training_obs_mode(json.loads((out / EV.RUN_FILE).read_text())) == (mode, "fidelity")
+        EV.run(EV.EvaluateConfig(out, episodes=1, horizon=3, record=False))
+        written = json.loads((out / EV.EVAL_FILE).read_text())
+        assert (written["obs_mode"], written["obs_mode_from"]) == (mode, "fidelity")
+
+
+def test_training_obs_mode_without_a_record_is_robomimic(tmp_path):
+    """No store (or no fidelity columns) to read: robomimic's semantics, said to be a default."""
+    from dtdata.pipelines.evaluate import training_obs_mode
+
+    info = {"resolved": {"store": str(tmp_path / "gone"), "task": "can"}, "data": {"by_source": {"ph": {}}}}
+    assert training_obs_mode(info) == ("robomimic", "default")

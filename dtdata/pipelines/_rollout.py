@@ -38,6 +38,7 @@ class RolloutSpec:
     horizon: int
     target_return: float
     device: str = "cpu"
+    obs_mode: str = "robomimic"  # the observation semantics of the training data (sim.env.OBS_MODES)
 
 
 @dataclass
@@ -97,7 +98,7 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int]) -> list[EpisodeRollout]:
     n = len(seeds)
     envs = _envs(spec.env_args, n)
     episodes = [EpisodeRollout(seed=int(s), target_return=float(spec.target_return)) for s in seeds]
-    obs = [_begin(env, ep) for env, ep in zip(envs, episodes, strict=True)]
+    obs = [_begin(env, ep, spec.obs_mode) for env, ep in zip(envs, episodes, strict=True)]
     reward_def = R.get(spec.reward)
     ctx = RolloutContext(n, cfg.context, cfg.act_dim, meta.normalizer, meta.rtg_scale)
     ctx.reset(np.arange(n), spec.target_return)
@@ -116,7 +117,7 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int]) -> list[EpisodeRollout]:
             ep.rtg.append(float(window.rtg[i, -1, 0]) / meta.rtg_scale)
             ep.obs.append(obs[i])
             actions[i] = chosen[j]
-            obs[i] = _step(envs[i], ep, chosen[j].astype(np.float64))
+            obs[i] = _step(envs[i], ep, chosen[j].astype(np.float64), spec.obs_mode)
             # the registry's rewards are causal: r_t is the last entry of the reward of the episode so far
             received[i] = reward_def.compute(ep.signals(), spec.reward_params)[-1]
             ep.reward.append(float(received[i]))
@@ -132,8 +133,12 @@ def _state_vector(obs: dict[str, np.ndarray], keys: tuple[str, ...]) -> np.ndarr
     return np.concatenate([np.asarray(obs[k], np.float64).ravel() for k in keys])
 
 
-def _begin(env: Any, ep: EpisodeRollout) -> dict[str, np.ndarray]:
-    """Reset `env` for the episode's seed and put it on the model compiled from the recorded XML."""
+def _begin(env: Any, ep: EpisodeRollout, obs_mode: str) -> dict[str, np.ndarray]:
+    """Reset `env` for the episode's seed and put it on the model compiled from the recorded XML.
+
+    The first observation is read as a recording's first one is in `obs_mode`: in robomimic's semantics from
+    the observation cache a model load leaves (sim.env.prime_observations).
+    """
     from dtdata.sim import env as E
 
     env.rng.bit_generator.state = np.random.default_rng(ep.seed).bit_generator.state
@@ -143,21 +148,32 @@ def _begin(env: Any, ep: EpisodeRollout) -> dict[str, np.ndarray]:
     E.restore_model(env, ep.model_xml, cache=False)
     E.set_state(env, start)
     E.refresh_controllers(env)
-    return E.observe(env)
+    if obs_mode == "robomimic":
+        E.prime_observations(env)
+    return E.observe(env, obs_mode)
 
 
-def _step(env: Any, ep: EpisodeRollout, action: np.ndarray) -> dict[str, np.ndarray]:
-    """Record the state, step the action, read the signals and the next observation on the forwarded state."""
+def _step(env: Any, ep: EpisodeRollout, action: np.ndarray, obs_mode: str) -> dict[str, np.ndarray]:
+    """Record the state, step the action, read the signals and the next observation on the forwarded state.
+
+    The observation is in `obs_mode`, the semantics of the training data, never step()'s own (its values are
+    a physics substep stale). In robomimic's single pass the object-to-eef values read what the previous
+    state's read left in the observation cache, as in its files: step() overwrites the cache, so it is put
+    back first.
+    """
     from dtdata.sim import env as E
 
     ep.states.append(E.get_state(env))
     ep.actions.append(action)
+    cache = E.observation_cache(env)
     env.step(action)
     env.sim.forward()  # step() ends on a physics step: bring derived quantities up to the new state
     success, dense = E.read_signals(env)
     ep.success.append(success)
     ep.dense.append(dense)
-    return E.observe(env)
+    if obs_mode == "robomimic":
+        E.restore_observation_cache(env, cache)
+    return E.observe(env, obs_mode)
 
 
 def _policy(checkpoint: str, device: str) -> tuple[Any, Any]:

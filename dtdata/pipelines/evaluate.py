@@ -4,7 +4,9 @@ N seeded episodes (seed S+i for episode i) are split into chunks played over `--
 chunk's envs stepped together with one batched policy call per step (`_rollout`). The env comes from the
 env_args the run trained on (its first source's), with reward shaping on; the horizon is the training
 sources' longest (PH 400, MH 500, MG 400) unless given; the target return is the checkpoint's p95 of the
-training returns unless given.
+training returns unless given. The policy sees observations in the semantics of its training data
+(`obs_mode`, sim.env.OBS_MODES): the one relabel's fidelity check found the training sources follow, else
+robomimic's (the semantics of every file its dataset_states_to_obs.py writes, and of `dtdata generate`'s).
 
 Outputs, each staged and renamed into place: `eval.json` (success rate with a 95% Wilson interval, return
 mean/std, one row per episode) and `rollouts/`, a dtdata store with source `eval`: the episodes are written
@@ -57,9 +59,14 @@ class EvaluateConfig:
     record: bool = True  # write the rollouts store
     engine: str = "local"  # where the chunks are played: local processes or Ray (dtdata.engines)
     address: str | None = None  # the Ray cluster, for engine "ray"
+    obs_mode: str | None = None  # observation semantics fed to the policy; None: the training data's
 
     def __post_init__(self) -> None:
         from dtdata.engines import ENGINES
+        from dtdata.sim.env import check_obs_mode
+
+        if self.obs_mode is not None:
+            check_obs_mode(self.obs_mode)
 
         if self.engine not in ENGINES:
             raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
@@ -91,6 +98,8 @@ class EvaluateResult:
     horizon: int
     seconds: float
     rows: list[dict[str, Any]] = field(default_factory=list)
+    obs_mode: str = "robomimic"  # the observation semantics the policy was fed
+    obs_mode_from: str = "default"  # where it came from: "fidelity" (of the training sources), "config", "default"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -158,6 +167,7 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
         raise InputError("checkpoint is missing; train the run first", file=checkpoint)
     _, meta = load_policy(checkpoint)
     data = run_info["data"]
+    obs_mode, obs_mode_from = (config.obs_mode, "config") if config.obs_mode else training_obs_mode(run_info)
     spec = RolloutSpec(
         checkpoint=str(checkpoint.resolve()),
         env_args=run_info["env_args"],
@@ -167,6 +177,7 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
         horizon=config.horizon or horizon_for(list(data["by_source"])),
         target_return=resolve_target(config.target_return, meta.target_return),
         device=config.device,
+        obs_mode=obs_mode,
     )
     rollouts = _play(spec, config, progress)
     rollouts_path = None
@@ -176,9 +187,37 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
         rollouts_path = write_rollouts(config.run_dir, data["task"], spec, rollouts)
         if progress:
             progress("record rollouts", 1, 1)
-    result = summarise(config, spec, rollouts, rollouts_path, time.perf_counter() - t0)
+    result = summarise(config, spec, rollouts, rollouts_path, time.perf_counter() - t0, obs_mode_from)
     write_json_atomic(result.eval_path, _eval_json(result, config, run_info))
     return result
+
+
+def training_obs_mode(run_info: dict[str, Any]) -> tuple[str, str]:
+    """The observation semantics of a run's training sources, as relabel's fidelity check recorded them
+    (`fidelity.obs_mode` of their episodes), and where it came from: ("robomimic" | "fresh", "fidelity"), or
+    ("robomimic", "default") when nothing was recorded (fidelity off, or the store is gone)."""
+    from dtdata.errors import DtdataError
+    from dtdata.io.store import Store
+
+    resolved, column = run_info.get("resolved", {}), "fidelity.obs_mode"
+    try:
+        eps = Store.open(Path(resolved["store"])).episodes(resolved["task"])
+    except (KeyError, DtdataError, OSError):
+        eps = None
+    modes: dict[str, int] = {}
+    if eps is not None and column in eps.columns:
+        sources = set(run_info.get("data", {}).get("by_source", {})) or set(eps["source"].unique().to_list())
+        for mode in eps.filter(eps["source"].is_in(sorted(sources)))[column].drop_nulls().to_list():
+            if mode in ("robomimic", "fresh"):
+                modes[mode] = modes.get(mode, 0) + 1
+    if not modes:
+        log.warning("no recorded observation semantics for the training data: evaluating in robomimic's")
+        return "robomimic", "default"
+    mode = max(sorted(modes), key=lambda m: modes[m])
+    if len(modes) > 1:
+        log.warning("training episodes follow both observation semantics (%s): evaluating in %s",
+                    ", ".join(f"{m} {n}" for m, n in sorted(modes.items())), mode)
+    return mode, "fidelity"
 
 
 def reward_params(definition: dict[str, Any]) -> R.RewardParams:
@@ -206,7 +245,7 @@ def _play(spec: Any, config: EvaluateConfig, progress: Progress | None) -> list[
 
 
 def summarise(config: EvaluateConfig, spec: Any, rollouts: list[Any], rollouts_path: Path | None,
-              seconds: float) -> EvaluateResult:
+              seconds: float, obs_mode_from: str = "default") -> EvaluateResult:
     rows = [r.row() for r in rollouts]
     returns = np.array([r["return"] for r in rows], dtype=np.float64)
     wins = sum(r["success"] for r in rows)
@@ -216,7 +255,7 @@ def summarise(config: EvaluateConfig, spec: Any, rollouts: list[Any], rollouts_p
         successes=wins, success_rate=wins / n, success_ci95=wilson_interval(wins, n),
         return_mean=float(returns.mean()), return_std=float(returns.std()),
         length_mean=float(np.mean([r["length"] for r in rows])), target_return=spec.target_return,
-        horizon=spec.horizon, seconds=seconds, rows=rows,
+        horizon=spec.horizon, seconds=seconds, rows=rows, obs_mode=spec.obs_mode, obs_mode_from=obs_mode_from,
     )
 
 
