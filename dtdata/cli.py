@@ -498,6 +498,10 @@ def inspect(
     render_every: Annotated[int, typer.Option(help="Render every K-th step.")] = 1,
     image_size: Annotated[int, typer.Option(help="Rendered image width and height, pixels.")] = 128,
     camera: Annotated[str, typer.Option(help="robosuite camera to render.")] = "agentview",
+    cameras: Annotated[str | None, typer.Option(
+        help="Recorded camera observations to show, comma-separated (e.g. agentview,robot0_eye_in_hand), "
+             "or 'none' (default: every <camera>_image in the store).")] = None,
+    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality of the recorded frames in the recording.")] = 90,
     save: Annotated[Path | None, typer.Option(
         help="Write the recording to this .rrd file (default where no display exists: PATH/inspect.rrd).")] = None,
     serve: Annotated[bool, typer.Option("--serve", help="Serve the web viewer on --port and wait.")] = False,
@@ -505,14 +509,16 @@ def inspect(
     port: Annotated[int, typer.Option(help="Web viewer port for --serve.")] = 9090,
     as_json: JsonOpt = False,
 ) -> None:
-    """Show episodes side by side in rerun (rewards, returns-to-go, actions, paths, renders), or a run's curves."""
+    """Show episodes side by side in rerun (rewards, returns-to-go, actions, paths, camera frames, renders), or a
+    run's curves."""
     from dtdata.pipelines import inspect as pipeline
 
     def go():
         config = pipeline.InspectConfig(
             path, episodes=tuple(episode or ()), where=where, max_episodes=max_episodes, task=task,
             color_by=color_by, render=render, render_every=render_every, image_size=image_size, camera=camera,
-            save=save, serve=serve, spawn=spawn, port=port,
+            cameras=pipeline.parse_cameras(cameras), jpeg_quality=jpeg_quality, save=save, serve=serve,
+            spawn=spawn, port=port,
         )
         with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
@@ -524,6 +530,9 @@ def inspect(
         _print_json(result.to_dict())
     else:
         rendered = f", {result.frames} frames rendered in {result.render_seconds:.1f} s" if result.frames else ""
+        if result.camera_frames:
+            rendered += (f", {result.camera_frames} recorded frames of {', '.join(result.cameras)} "
+                         f"({result.camera_bytes / 1e6:.1f} MB as JPEG) in {result.camera_seconds:.1f} s")
         opened = {"save": f"wrote {result.target}; open it with `rerun {result.target}`",
                   "spawn": f"sent to the {result.target}", "serve": f"serving at {result.target} (Ctrl-C stops)"}
         for line in (f"{result.chosen}; {result.entities} entities, {result.steps} steps logged in "

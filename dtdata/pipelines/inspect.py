@@ -2,9 +2,10 @@
 
 A store: the episodes named (`--episode`), or those passing `--where`, or, with neither, up to
 `--max-episodes` spread evenly over the quality percentiles within each source, so the best, the worst and
-those between are side by side. A run folder (it holds run.json): loss and learning rate from
-metrics.parquet, and the rollouts store RUN_DIR/rollouts shown like any episodes, plus the target
-return-to-go the policy was given against the one it achieved.
+those between are side by side. Stores with camera observations (robomimic's `<camera>_image`) show the
+recorded frames, one view per camera, on the same `step` timeline (`dtdata.viz.cameras`). A run folder
+(it holds run.json): loss and learning rate from metrics.parquet, and the rollouts store RUN_DIR/rollouts
+shown like any episodes, plus the target return-to-go the policy was given against the one it achieved.
 
 The rerun work is `dtdata.viz`'s; this module chooses what to show and where it goes.
 """
@@ -28,6 +29,7 @@ from dtdata.errors import ConfigError, InputError, StoreError
 from dtdata.io.store import Store
 from dtdata.pipelines.evaluate import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE
 from dtdata.pipelines.train import METRICS as METRICS_FILE
+from dtdata.viz import cameras as C
 from dtdata.viz import episodes as V
 
 log = logging.getLogger(__name__)
@@ -51,6 +53,8 @@ class InspectConfig:
     render_every: int = 1
     image_size: int = 128
     camera: str = "agentview"
+    cameras: tuple[str, ...] | None = None  # recorded cameras shown; None: all, (): none
+    jpeg_quality: int = 90
     save: Path | None = None
     serve: bool = False
     spawn: bool = False
@@ -59,6 +63,8 @@ class InspectConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "path", Path(self.path))
         object.__setattr__(self, "episodes", tuple(int(e) for e in self.episodes))
+        if self.cameras is not None:
+            object.__setattr__(self, "cameras", tuple(str(c) for c in self.cameras))
         if self.save is not None:
             object.__setattr__(self, "save", Path(self.save))
             if self.save.suffix != ".rrd":
@@ -69,6 +75,9 @@ class InspectConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
             raise ConfigError(f"--image-size must be an integer in [16, 1024], got {self.image_size!r}")
+        if isinstance(self.jpeg_quality, bool) or not isinstance(self.jpeg_quality, int) or \
+                not 1 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"--jpeg-quality must be an integer in [1, 100], got {self.jpeg_quality!r}")
         if not isinstance(self.port, int) or not 1 <= self.port <= 65535:
             raise ConfigError(f"--port must be in [1, 65535], got {self.port!r}")
         chosen = [flag for flag, on in (("--save", self.save is not None), ("--serve", self.serve),
@@ -99,6 +108,10 @@ class InspectResult:
     log_seconds: float
     frames: int = 0
     render_seconds: float = 0.0
+    cameras: list[str] = field(default_factory=list)  # recorded cameras shown
+    camera_frames: int = 0
+    camera_bytes: int = 0  # encoded (JPEG) size of those frames
+    camera_seconds: float = 0.0
     training: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
@@ -115,8 +128,8 @@ def run(config: InspectConfig, progress: Progress | None = None) -> InspectResul
     t0 = time.perf_counter()
     shown = _Shown.of_run(config) if (config.path / RUN_FILE).is_file() else _Shown.of_store(config, config.path)
     signals = V.signals_of(shown.views)
-    layout = blueprint.build(shown.views, signals, render=config.render, training=shown.training_names,
-                             run_doc=shown.kind == "run")
+    layout = blueprint.build(shown.views, signals, render=config.render, cameras=[c.name for c in shown.cameras],
+                             training=shown.training_names, run_doc=shown.kind == "run")
     target = sink.resolve(config.sink, config.save, config.path / DEFAULT_FILE, config.port)
     if target.note:
         log.info(target.note)
@@ -128,6 +141,11 @@ def run(config: InspectConfig, progress: Progress | None = None) -> InspectResul
         if shown.metrics is not None:
             entities += len(L.log_training(recording.stream, shown.metrics, shown.run_text))
         log_seconds = time.perf_counter() - t1
+        recorded = C.Logged([], 0, 0, 0.0)
+        if shown.cameras and shown.views:
+            assert shown.store is not None and shown.task is not None
+            recorded = C.log_recorded(recording.stream, shown.store, shown.task, shown.views, shown.cameras,
+                                      quality=config.jpeg_quality, progress=progress)
         frames, render_seconds = (0, 0.0)
         if config.render and shown.rows:
             frames, render_seconds = _render(config, shown, recording.stream, progress)
@@ -139,7 +157,9 @@ def run(config: InspectConfig, progress: Progress | None = None) -> InspectResul
         path=config.path, kind=shown.kind, task=shown.task, sink=target.sink, target=target.where, note=target.note,
         episodes=[v.episode for v in shown.views], chosen=shown.chosen, color_by=shown.color_by, entities=entities,
         steps=int(sum(len(v.steps) for v in shown.views)), log_seconds=log_seconds, frames=frames,
-        render_seconds=render_seconds, training=shown.training_names, seconds=time.perf_counter() - t0,
+        render_seconds=render_seconds, cameras=recorded.cameras, camera_frames=recorded.frames,
+        camera_bytes=recorded.encoded_bytes, camera_seconds=recorded.seconds, training=shown.training_names,
+        seconds=time.perf_counter() - t0,
     )
 
 
@@ -175,6 +195,7 @@ class _Shown:
     metrics: dict[str, np.ndarray] | None = None
     run_text: str = ""
     training_names: list[str] = field(default_factory=list)
+    cameras: list[C.Camera] = field(default_factory=list)  # the recorded cameras shown
 
     @classmethod
     def of_store(cls, config: InspectConfig, path: Path, *, trained: str | None = None,
@@ -190,7 +211,8 @@ class _Shown:
         note = (f"colour: {color_by}, red (0) → yellow (50) → green (100)" if color_by else
                 "colour: by source (" + ", ".join(f"{s} rgb{c}" for s, c in V.SOURCE_COLORS.items()) + ")")
         title = f"{store.path.name}/{task}: {len(views)} episodes"
-        return cls(kind, title, store, task, rows, views, chosen, color_by, note)
+        cameras = C.choose_cameras(C.recorded_cameras(store, task), config.cameras, file=store.path / task)
+        return cls(kind, title, store, task, rows, views, chosen, color_by, note, cameras=cameras)
 
     @classmethod
     def of_run(cls, config: InspectConfig) -> _Shown:
@@ -209,6 +231,14 @@ class _Shown:
         shown.run_text = run_markdown(run_dir, run_info, evaluation, shown.metrics)
         shown.training_names = [f"{V.TRAIN}/{V.signal_name(c)}" for c in training_columns(shown.metrics)]
         return shown
+
+
+def parse_cameras(text: str | None) -> tuple[str, ...] | None:
+    """`--cameras`: None (all recorded), `none` (no recorded frames), or comma-separated camera names."""
+    if text is None:
+        return None
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    return () if names in ((), ("none",)) else names
 
 
 def color_column(episodes: pl.DataFrame, asked: str | None, preferred: str | None = None, *,

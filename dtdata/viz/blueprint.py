@@ -5,6 +5,9 @@
     ├──────────────────────────┤ grid: reward/<kind> · rtg/<kind> · success  │
     │ [camera per episode]     │       · action dx..gripper · gripper        │
     ├──────────────────────────┤       · [target vs achieved rtg] (RUN_DIR)  │
+    │ [recorded: one view per  │                                             │
+    │  camera, episodes tiled] │                                             │
+    ├──────────────────────────┤                                             │
     │ tabs: summary · ep docs  │                                             │
     └──────────────────────────┴─────────────────────────────────────────────┘
 """
@@ -36,8 +39,9 @@ def signal_title(signal: str) -> str:
 
 
 def build(views: Sequence[V.EpisodeView], signals: Sequence[str], *, render: bool = False,
-          training: Sequence[str] = (), run_doc: bool = False) -> Any:
-    """The blueprint for these episodes; `training` lists /train entities to plot, `run_doc` adds /meta/run."""
+          cameras: Sequence[str] = (), training: Sequence[str] = (), run_doc: bool = False) -> Any:
+    """The blueprint for these episodes; `cameras` names the recorded cameras (one view each, episodes tiled),
+    `training` lists /train entities to plot, `run_doc` adds /meta/run."""
     import rerun.blueprint as rrb
 
     legend = len(views) <= LEGEND_EPISODES  # a longer legend covers the plot; the summary tab lists them all
@@ -57,6 +61,12 @@ def build(views: Sequence[V.EpisodeView], signals: Sequence[str], *, render: boo
     if render:
         cams = [rrb.Spatial2DView(origin=V.camera_path(v.key), name=v.label) for v in views]
         left.append(rrb.Grid(*cams, name="scene"))
+        left_shares.append(3.0)
+    if cameras:
+        # no visual_bounds: the view fits its tiles, and rerun 0.23's Range1D needs numpy >= 2
+        recorded = [rrb.Spatial2DView(origin=V.obs_camera_path(name), name=f"{name} (recorded)")
+                    for name in cameras]
+        left.append(rrb.Horizontal(*recorded, name="recorded cameras"))
         left_shares.append(3.0)
     docs = [rrb.TextDocumentView(origin=V.meta_path("run"), name="run")] if run_doc else []
     docs.append(rrb.TextDocumentView(origin=V.meta_path("summary"), name="episodes"))

@@ -4,7 +4,9 @@ A signal is a time series over the episode's steps, shown in one time-series vie
 overlaid: `reward/<kind>` (the recorded `reward` as `recorded`, each relabelled `reward.<name>`), `rtg/<kind>`
 (its return-to-go, Σ_{t' >= t} r_t'), `success`, `action/<dim>`, `gripper` (finger opening), and for
 evaluation rollouts `rtg_target` (the target return-to-go the policy was given against the one achieved).
-Paths are the end-effector and object positions, [N, 3]. Entity paths are defined here and nowhere else.
+Paths are the end-effector and object positions, [N, 3]. Recorded camera frames go under `/obs/<camera>/<ep>`
+(`dtdata.viz.cameras`), scenes rendered from states under `/camera/<ep>`. Entity paths are defined here and
+nowhere else.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from dtdata.io.store import Store, column_to_numpy, episode_runs
 TIMELINE = "step"
 SERIES = "/series"
 WORLD = "/world"
-CAMERA = "/camera"
+CAMERA = "/camera"  # scenes rendered from the recorded states (--render)
+OBS = "/obs"  # camera observations as recorded in the store
 META = "/meta"
 TRAIN = "/train"
 
@@ -70,6 +73,20 @@ def world_path(key: str, name: str) -> str:
 
 def camera_path(key: str) -> str:
     return f"{CAMERA}/{key}"
+
+
+def obs_camera_path(camera: str) -> str:
+    """The recorded frames of one camera, every episode a tile under it."""
+    return f"{OBS}/{camera}"
+
+
+def obs_frame_path(camera: str, key: str) -> str:
+    return f"{OBS}/{camera}/{key}"
+
+
+def obs_label_path(camera: str, key: str) -> str:
+    """The outline and label of an episode's tile; a child, so it moves with the tile."""
+    return f"{OBS}/{camera}/{key}/label"
 
 
 def meta_path(key: str) -> str:

@@ -1,4 +1,5 @@
-"""Sending EpisodeViews, frames and training curves to a rerun recording, a column at a time.
+"""Sending EpisodeViews, frames (rendered, or recorded and encoded) and training curves to a rerun recording,
+a column at a time.
 
 Per entity: its style (colour, name, radius) once as static data, then every step in one `send_columns` call
 on the `step` timeline. Nothing here is called per step.
@@ -85,6 +86,29 @@ def log_frames(rec: Any, key: str, steps: np.ndarray, frames: np.ndarray) -> Non
     rec.log(path, rr.Image.from_fields(format=fmt), static=True)
     rec.send_columns(path, indexes=[rr.TimeColumn(V.TIMELINE, sequence=np.asarray(steps, np.int64))],
                      columns=rr.Image.columns(buffer=np.ascontiguousarray(frames).reshape(len(frames), -1)))
+
+
+def log_camera_tile(rec: Any, camera: str, view: V.EpisodeView, corner: np.ndarray, size: tuple[int, int],
+                    media_type: str) -> None:
+    """Where one episode's recorded frames of `camera` sit in the camera's view: a tile at `corner` (x, y
+    pixels) of `size` (height, width), outlined and labelled in the episode's colour."""
+    import rerun as rr
+
+    h, w = size
+    path = V.obs_frame_path(camera, view.key)
+    rec.log(path, rr.EncodedImage.from_fields(media_type=media_type),
+            rr.Transform3D(translation=[float(corner[0]), float(corner[1]), 0.0]), static=True)
+    rec.log(V.obs_label_path(camera, view.key),
+            rr.Boxes2D(mins=[0, 0], sizes=[w, h], labels=[view.label], colors=[view.color], show_labels=True),
+            static=True)
+
+
+def log_encoded_frames(rec: Any, path: str, steps: np.ndarray, blobs: Sequence[bytes]) -> None:
+    """Encoded frames (one blob each, [F]) of one entity at `steps` [F]."""
+    import rerun as rr
+
+    rec.send_columns(path, indexes=[rr.TimeColumn(V.TIMELINE, sequence=np.asarray(steps, np.int64))],
+                     columns=rr.EncodedImage.columns(blob=list(blobs)))
 
 
 def log_training(rec: Any, metrics: dict[str, np.ndarray], text: str) -> list[str]:
