@@ -1,0 +1,134 @@
+"""`dtdata inspect` of an image store: .rrd size and time for N episodes × 2 cameras of 84×84 recorded frames.
+
+The store: hand-built Lift-shaped files (tests.factories.make_file), N episodes of L steps, with obs
+`agentview_image` and `robot0_eye_in_hand_image` [L, 84, 84, 3] uint8. `rendered` frames are real robosuite
+renders (robomimic's orientation: MuJoCo's rows flipped) of the states of one generated Lift PH demo, cycled
+over the episodes' steps (each episode starts at a different offset), so the JPEG sizes are those of real
+frames; `synthetic` frames are tests.image_store's flat two-colour frames (much smaller as JPEG). dtdata is
+timed end to end through `dtdata inspect --save` (store reads, signals, frames read a batch at a time and
+encoded, .rrd written). The reference logs the same frames as raw RGB (rr.Image, the `--render` path), timed
+on a few episodes and scaled.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+SIZE = 84
+
+
+def rendered_frames(workdir: Path, size: int = SIZE) -> dict[str, np.ndarray]:
+    """camera -> [R, size, size, 3] uint8: every state of one generated Lift PH demo, rendered upright."""
+    from dtdata.io import robomimic as rm
+    from dtdata.pipelines.generate import GenerateConfig
+    from dtdata.pipelines.generate import run as generate
+    from dtdata.sim import env as E
+
+    files = generate(GenerateConfig(out_dir=workdir / "generated", task="lift", seed=0, ph=1, mh=0, mg=0)).files
+    with rm.RobomimicReader(files["ph"]) as reader:
+        meta, demo = reader.meta, next(reader.iter_demos())
+    out = {}
+    for camera in CAMERAS:
+        env = E.make_env(meta.env_args, render=True, camera=camera, image_size=size)
+        E.restore_model(env, demo.attrs["model_file"])
+        frames = []
+        for state in demo.datasets["states"]:
+            E.set_state(env, state)
+            frames.append(E.render_frame(env, camera, size))
+        env.close()
+        out[camera] = np.stack(frames)
+    return out
+
+
+def build_image_store(workdir: Path, episodes: int, length: int, frames: str = "rendered", seed: int = 0) -> Path:
+    from dtdata.io import robomimic as rm
+    from dtdata.pipelines.convert import ConvertConfig
+    from dtdata.pipelines.convert import run as convert
+    from tests import image_store as IS
+    from tests.factories import make_file
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    source = rendered_frames(workdir) if frames == "rendered" else None
+    low_dim = make_file(workdir / "low_dim_ph.hdf5", n_demos=episodes, lengths=[length] * episodes, seed=seed)
+    with rm.RobomimicReader(low_dim) as reader:
+        meta, demos = reader.meta, list(reader.iter_demos())
+    for i, demo in enumerate(demos):
+        for camera in CAMERAS:
+            if source is None:
+                demo.datasets[f"obs/{camera}_image"] = IS.synthetic_frames(length, camera, i, SIZE)
+            else:
+                pick = (np.arange(length) + 7 * i) % len(source[camera])
+                demo.datasets[f"obs/{camera}_image"] = source[camera][pick]
+    h5 = rm.write_file(workdir / "image_ph.hdf5", meta, demos)
+    store_path = workdir / "store"
+    shutil.rmtree(store_path, ignore_errors=True)
+    convert(ConvertConfig((h5,), store_path, "ph"))
+    return store_path
+
+
+def time_reference(store_path: Path, out: Path, episodes: int) -> dict[str, Any]:
+    """The same frames logged raw (rr.Image via viz.log.log_frames), one entity per episode and camera."""
+    from dtdata.io.store import Store
+    from dtdata.viz import cameras as C
+    from dtdata.viz import log as L
+
+    store = Store.open(store_path)
+    task = store.only_task()
+    rows = store.episodes(task).sort("episode").head(episodes).to_dicts()
+    cams = C.recorded_cameras(store, task)
+    import rerun as rr
+
+    t0 = time.perf_counter()
+    stream = rr.RecordingStream("dtdata-bench", recording_id=str(uuid.uuid4()))
+    stream.save(out)
+    frames = 0
+    for ep, steps, got in C.iter_frames(store, task, [(int(r["episode"]), int(r["length"])) for r in rows], cams):
+        for cam in cams:
+            L.log_frames(stream, f"{cam.name}/ep{ep}", steps, got[cam.name])
+            frames += len(steps)
+    stream.flush(blocking=True)
+    stream.disconnect()
+    return {"episodes": len(rows), "frames": frames, "seconds": time.perf_counter() - t0,
+            "rrd_bytes": out.stat().st_size}
+
+
+def bench_inspect_images(workdir: Path, episodes: int = 100, length: int = 200, frames: str = "rendered",
+                         reference_episodes: int = 5) -> dict[str, Any]:
+    from dtdata.pipelines.inspect import InspectConfig, run
+
+    store_path = build_image_store(workdir, episodes, length, frames)
+    out = workdir / "images.rrd"
+    t0 = time.perf_counter()
+    result = run(InspectConfig(store_path, max_episodes=episodes, save=out))
+    seconds = time.perf_counter() - t0
+    ref = time_reference(store_path, workdir / "raw.rrd", reference_episodes)
+    scale = result.camera_frames / max(ref["frames"], 1)
+    rrd = out.stat().st_size
+    return {
+        "frames_kind": frames, "episodes": len(result.episodes), "length": length, "cameras": len(result.cameras),
+        "frames": result.camera_frames, "rrd_mb": rrd / 1e6, "rrd_bytes_per_frame": rrd / result.camera_frames,
+        "jpeg_bytes_per_frame": result.camera_bytes / result.camera_frames, "raw_bytes_per_frame": SIZE * SIZE * 3,
+        "inspect_s": seconds, "camera_s": result.camera_seconds,
+        "raw_rgb_rrd_mb_scaled": ref["rrd_bytes"] * scale / 1e6, "raw_rgb_s_scaled": ref["seconds"] * scale,
+        "raw_reference_episodes": ref["episodes"],
+    }
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("workdir", type=Path, nargs="?", default=Path("bench-out/inspect_images"))
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--length", type=int, default=200)
+    parser.add_argument("--frames", choices=("rendered", "synthetic"), default="rendered")
+    args = parser.parse_args()
+    print(json.dumps(bench_inspect_images(args.workdir, args.episodes, args.length, args.frames), indent=1))
