@@ -3,8 +3,8 @@
 The store: hand-built Lift-shaped files (tests.factories.make_file), N episodes of L steps, with obs
 `agentview_image` and `robot0_eye_in_hand_image` [L, 84, 84, 3] uint8. `rendered` frames are real robosuite
 renders (robomimic's orientation: MuJoCo's rows flipped) of the states of one generated Lift PH demo, cycled
-over the episodes' steps (each episode starts at a different offset), so the JPEG sizes are those of real
-frames; `synthetic` frames are tests.image_store's flat two-colour frames (much smaller as JPEG). dtdata is
+over the episodes' steps (each episode starts at a different offset) and made distinct (`unique`), so the JPEG
+sizes are those of real frames; `synthetic` frames are tests.image_store's flat two-colour frames (much smaller as JPEG). dtdata is
 timed end to end through `dtdata inspect --save` (store reads, signals, frames read a batch at a time and
 encoded, .rrd written). The reference logs the same frames as raw RGB (rr.Image, the `--render` path), timed
 on a few episodes and scaled.
@@ -48,6 +48,15 @@ def rendered_frames(workdir: Path, size: int = SIZE) -> dict[str, np.ndarray]:
     return out
 
 
+def unique(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Cycled frames made distinct: ±3 grey levels of noise in each frame's first 8×8 block. It shifts the
+    rest of the JPEG bit stream, so rerun's LZ4 finds no repeated frames to fold (real episodes have none)."""
+    out = frames.copy()
+    noise = rng.integers(-3, 4, size=(len(frames), 8, 8, frames.shape[-1]))
+    out[:, :8, :8] = np.clip(out[:, :8, :8].astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    return out
+
+
 def build_image_store(workdir: Path, episodes: int, length: int, frames: str = "rendered", seed: int = 0) -> Path:
     from dtdata.io import robomimic as rm
     from dtdata.pipelines.convert import ConvertConfig
@@ -57,6 +66,7 @@ def build_image_store(workdir: Path, episodes: int, length: int, frames: str = "
 
     workdir.mkdir(parents=True, exist_ok=True)
     source = rendered_frames(workdir) if frames == "rendered" else None
+    rng = np.random.default_rng(seed)
     low_dim = make_file(workdir / "low_dim_ph.hdf5", n_demos=episodes, lengths=[length] * episodes, seed=seed)
     with rm.RobomimicReader(low_dim) as reader:
         meta, demos = reader.meta, list(reader.iter_demos())
@@ -66,7 +76,7 @@ def build_image_store(workdir: Path, episodes: int, length: int, frames: str = "
                 demo.datasets[f"obs/{camera}_image"] = IS.synthetic_frames(length, camera, i, SIZE)
             else:
                 pick = (np.arange(length) + 7 * i) % len(source[camera])
-                demo.datasets[f"obs/{camera}_image"] = source[camera][pick]
+                demo.datasets[f"obs/{camera}_image"] = unique(source[camera][pick], rng)
     h5 = rm.write_file(workdir / "image_ph.hdf5", meta, demos)
     store_path = workdir / "store"
     shutil.rmtree(store_path, ignore_errors=True)
@@ -109,6 +119,7 @@ def bench_inspect_images(workdir: Path, episodes: int = 100, length: int = 200, 
     t0 = time.perf_counter()
     result = run(InspectConfig(store_path, max_episodes=episodes, save=out))
     seconds = time.perf_counter() - t0
+    bare = run(InspectConfig(store_path, max_episodes=episodes, cameras=(), save=workdir / "no_cameras.rrd"))
     ref = time_reference(store_path, workdir / "raw.rrd", reference_episodes)
     scale = result.camera_frames / max(ref["frames"], 1)
     rrd = out.stat().st_size
@@ -116,7 +127,8 @@ def bench_inspect_images(workdir: Path, episodes: int = 100, length: int = 200, 
         "frames_kind": frames, "episodes": len(result.episodes), "length": length, "cameras": len(result.cameras),
         "frames": result.camera_frames, "rrd_mb": rrd / 1e6, "rrd_bytes_per_frame": rrd / result.camera_frames,
         "jpeg_bytes_per_frame": result.camera_bytes / result.camera_frames, "raw_bytes_per_frame": SIZE * SIZE * 3,
-        "inspect_s": seconds, "camera_s": result.camera_seconds,
+        "rrd_mb_without_cameras": (workdir / "no_cameras.rrd").stat().st_size / 1e6,
+        "inspect_s": seconds, "camera_s": result.camera_seconds, "inspect_s_without_cameras": bare.seconds,
         "raw_rgb_rrd_mb_scaled": ref["rrd_bytes"] * scale / 1e6, "raw_rgb_s_scaled": ref["seconds"] * scale,
         "raw_reference_episodes": ref["episodes"],
     }
