@@ -125,7 +125,7 @@ def test_frames_are_encoded_and_small(saved):
     assert rrd.stat().st_size < result.camera_frames * raw / 5  # the whole file, signals and all
 
 
-def test_tiles_carry_the_episode_labels_in_their_colours(saved, image_store):
+def test_tiles_carry_the_episode_colours_and_labels(saved, image_store):
     _, rrd = saved
     row = Store.open(image_store).episodes(TASK).sort("episode").row(1, named=True)
     label = f"/obs/agentview/ep{row['episode']}/label"

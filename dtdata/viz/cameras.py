@@ -1,8 +1,8 @@
 """Camera observations recorded in a store, logged as encoded frames on the `step` timeline.
 
 robomimic's image layout: obs `<camera>_image`, uint8 [H, W, 3] (84×84 in its released image files). Each camera
-gets one 2D view, in which every shown episode is a tile (its label in the episode's colour), so scrubbing the
-timeline plays all episodes side by side against their rewards and returns-to-go.
+gets one 2D view, in which every shown episode is a tile outlined in the episode's colour (its label on hover),
+so scrubbing the timeline plays all episodes side by side against their rewards and returns-to-go.
 
 Which way up: robomimic's image files are written by dataset_states_to_obs.py through its EnvRobosuite, whose
 `get_observation` flips every rgb observation (`di[k][::-1]`), because robosuite 1.5 renders bottom-up by

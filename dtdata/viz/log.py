@@ -91,7 +91,8 @@ def log_frames(rec: Any, key: str, steps: np.ndarray, frames: np.ndarray) -> Non
 def log_camera_tile(rec: Any, camera: str, view: V.EpisodeView, corner: np.ndarray, size: tuple[int, int],
                     media_type: str) -> None:
     """Where one episode's recorded frames of `camera` sit in the camera's view: a tile at `corner` (x, y
-    pixels) of `size` (height, width), outlined and labelled in the episode's colour."""
+    pixels) of `size` (height, width), outlined in the episode's colour. The label shows on hover: drawn, rerun
+    0.23 places one label of the grid over the tiles and hides the others."""
     import rerun as rr
 
     h, w = size
@@ -99,7 +100,7 @@ def log_camera_tile(rec: Any, camera: str, view: V.EpisodeView, corner: np.ndarr
     rec.log(path, rr.EncodedImage.from_fields(media_type=media_type),
             rr.Transform3D(translation=[float(corner[0]), float(corner[1]), 0.0]), static=True)
     rec.log(V.obs_label_path(camera, view.key),
-            rr.Boxes2D(mins=[0, 0], sizes=[w, h], labels=[view.label], colors=[view.color], show_labels=True),
+            rr.Boxes2D(mins=[0, 0], sizes=[w, h], labels=[view.label], colors=[view.color], show_labels=False),
             static=True)
 
 
