@@ -55,3 +55,31 @@ def recorded_frames(src: Path, demo: str, camera: str) -> np.ndarray:
 
     with h5py.File(src, "r") as h5:
         return h5[f"data/{demo}/obs/{camera}_image"][()]
+
+
+def robomimic_image_file(src: Path, dst: Path, *, steps: int = 6, size: int = 84) -> tuple[Path, dict[str, np.ndarray]]:
+    """The first demo of `src`, cut to `steps` states, with camera observations made as robomimic's
+    dataset_states_to_obs.py makes them (its EnvRobosuite: reset_to each state, get_observation); also returns
+    camera -> the raw MuJoCo renders [steps, size, size, 3] of the same states. Needs robomimic."""
+    import robomimic.utils.env_utils as EnvUtils
+
+    with rm.RobomimicReader(src) as reader:
+        meta, demo = reader.meta, next(reader.iter_demos())
+    env = EnvUtils.create_env_for_data_processing(env_meta=meta.env_args, camera_names=list(CAMERAS),
+                                                  camera_height=size, camera_width=size, reward_shaping=False)
+    states = demo.datasets["states"][:steps]
+    env.reset_to({"model": demo.attrs["model_file"], "states": states[0]})
+    images: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
+    raw: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
+    for state in states:
+        obs = env.reset_to({"states": state})
+        for camera in CAMERAS:
+            images[camera].append(obs[f"{camera}_image"])
+            raw[camera].append(env.env.sim.render(camera_name=camera, width=size, height=size))
+    demo.datasets = {k: v[:steps] for k, v in demo.datasets.items()}
+    demo.datasets.update({f"obs/{c}_image": np.stack(images[c]) for c in CAMERAS})
+    demo.attrs["num_samples"] = steps
+    meta.demo_names = [demo.name]
+    meta.masks = {}
+    meta.data_attrs["total"] = steps
+    return rm.write_file(dst, meta, [demo]), {c: np.stack(v) for c, v in raw.items()}

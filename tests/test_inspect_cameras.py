@@ -187,3 +187,22 @@ def test_low_dim_store_has_no_recorded_cameras(generated_store, tmp_path):
     with pytest.raises(Exception, match="has no recorded camera 'agentview' \\(recorded: none\\)"):
         I.run(I.InspectConfig(generated_store, episodes=(0,), cameras=("agentview",), save=tmp_path / "x.rrd"))
     assert not (tmp_path / "x.rrd").exists()
+
+
+def test_frames_robomimic_writes_show_upright(generated, tmp_path):
+    """robomimic's own image pipeline flips MuJoCo's bottom-up renders, so a frame shown as stored is upright."""
+    pytest.importorskip("robomimic")
+    from dtdata.pipelines.convert import ConvertConfig
+    from dtdata.pipelines.convert import run as convert
+
+    h5, raw = IS.robomimic_image_file(generated["ph"], tmp_path / "lift_ph_image.hdf5")
+    convert(ConvertConfig((h5,), tmp_path / "store"))
+    I.run(I.InspectConfig(tmp_path / "store", save=tmp_path / "rm.rrd"))
+    for cam in IS.CAMERAS:
+        stored = IS.recorded_frames(h5, "demo_0", cam)
+        np.testing.assert_array_equal(stored, raw[cam][:, ::-1])  # robosuite 1.5 "opengl" rows, flipped once
+        _, shown, _ = _decoded(tmp_path / "rm.rrd", f"/obs/{cam}/ep0")
+        assert np.abs(shown.astype(np.int16) - stored).mean() < 3
+    # agentview upright: the robot and the dark back wall above, the bright table below
+    _, shown, _ = _decoded(tmp_path / "rm.rrd", "/obs/agentview/ep0")
+    assert shown[:, :20].mean() + 60 < shown[:, -20:].mean()
