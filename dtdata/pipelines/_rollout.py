@@ -83,8 +83,12 @@ class EpisodeRollout:
 _WORKER: dict[str, Any] = {}  # "policy" -> (key, policy, meta); "envs" -> (key, [env, ...])
 
 
-def rollout_seeds(spec: RolloutSpec, seeds: list[int]) -> list[EpisodeRollout]:
-    """Play one episode per seed with the spec's policy, all at once; episodes end at success or the horizon."""
+def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> list[EpisodeRollout]:
+    """Play one episode per seed with the spec's policy, all at once; episodes end at success or the horizon.
+
+    `actor`, if given, chooses the actions in place of the checkpoint's policy (same `act(**window)` call,
+    same windows); the checkpoint still gives the context, normalisation and return-to-go scale.
+    """
     import torch
 
     from dtdata.learn.model import INPUT_KEYS
@@ -93,6 +97,7 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int]) -> list[EpisodeRollout]:
     if os.environ.get("OMP_NUM_THREADS") == "1":  # a pool worker: one core each
         torch.set_num_threads(1)
     policy, meta = _policy(spec.checkpoint, spec.device)
+    policy = policy if actor is None else actor
     cfg = meta.model_config
     n = len(seeds)
     envs = _envs(spec.env_args, n)
