@@ -74,7 +74,7 @@ def expert_actions(spec: RO.RolloutSpec, seed: int, task: str = "lift") -> tuple
 
 
 class ActionReplay:
-    """An actor that plays recorded actions in order (one env) and keeps every window it is given."""
+    """An actor that plays recorded actions in order (one env), then zeros, and keeps every window it is given."""
 
     def __init__(self, actions: np.ndarray) -> None:
         self.actions = actions.astype(np.float32)
@@ -84,7 +84,8 @@ class ActionReplay:
         import torch
 
         self.windows.append({k: v.numpy().copy() for k, v in window.items()})
-        return torch.from_numpy(self.actions[len(self.windows) - 1][None].copy())
+        t = len(self.windows) - 1
+        return torch.from_numpy(self.actions[t][None].copy() if t < len(self.actions) else np.zeros((1, 7), np.float32))
 
 
 @pytest.fixture(scope="module")
