@@ -91,7 +91,7 @@ def test_final_step_equals_recorded_next_state(can_files, tmp_path, source):
 
 def test_model_patcher_on_can_models(can_files):
     """Can's objects weigh only through their meshes, so the patcher takes the shared model as it is and
-    declines any other (a bin moved), leaving the live model untouched; a Replayer then compiles in full and
+    declines any other (a bin's leg thicker), leaving the live model untouched; a Replayer then compiles in full and
     replays a demo on the changed model exactly as a fresh Replayer does."""
     import h5py
     import mujoco
@@ -107,7 +107,7 @@ def test_model_patcher_on_can_models(can_files):
     env = E.make_env(E.default_env_args(TASK, reward_shaping=True))
     base = E.edit_model_xml(env, raw)
     env.close()
-    moved = base.replace('name="bin2" pos="0.1 0.28 0.8"', 'name="bin2" pos="0.1 0.3 0.81"')
+    moved = base.replace('name="bin2_leg1_visual" size="0.01 0.4"', 'name="bin2_leg1_visual" size="0.012 0.4"')
     assert moved != base
     live = mujoco.MjModel.from_xml_string(base)
     patcher = ModelPatcher(base, live)
@@ -119,13 +119,17 @@ def test_model_patcher_on_can_models(can_files):
 
     signals = frozenset({"success", "dense"})
     shared = Replayer(env_args, TASK, signals, fidelity=False)
-    for xml in (raw, moved, raw):
+    for xml, leg in ((raw, 0.01), (moved, 0.012), (raw, 0.01)):
         ep = EpisodeInput(0, xml, states, actions)
         got = shared.replay(ep).signals
-        want = Replayer(env_args, TASK, signals, fidelity=False).replay(ep).signals
+        fresh = Replayer(env_args, TASK, signals, fidelity=False)
+        want = fresh.replay(ep).signals
         for key in signals:
             np.testing.assert_array_equal(got[key], want[key], err_msg=key)
-    assert shared.env.sim.model.body("bin2").pos[2] == pytest.approx(0.8)
+        assert shared.env.sim.model.geom("bin2_leg1_visual").size[0] == pytest.approx(leg)
+        for name in ("body_pos", "body_mass", "geom_size", "geom_friction"):
+            assert np.array_equal(getattr(shared.env.sim.model, name), getattr(fresh.env.sim.model, name)), name
+        fresh.env.close()
 
 
 @pytest.fixture(scope="module")
