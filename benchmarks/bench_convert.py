@@ -29,30 +29,44 @@ def plain_h5py_read(path: Path) -> int:
 
 
 def bench_convert(files: list[Path], workdir: Path, repeats: int = 3) -> dict[str, Any]:
+    from benchmarks.timing import alternate
     from dtdata.pipelines.convert import ConvertConfig, run
 
     size = sum(f.stat().st_size for f in files)
-    best_read = best_convert = float("inf")
-    steps = 0
-    for _ in range(repeats):  # alternating, best of each: the machines are shared
+    steps = sum(plain_h5py_read(f) for f in files)
+    out = workdir / "convert-store"
+
+    def read() -> float:
         t0 = time.perf_counter()
-        steps = sum(plain_h5py_read(f) for f in files)
-        best_read = min(best_read, time.perf_counter() - t0)
-        out = workdir / "convert-store"
+        plain_h5py_read_all(files)
+        return time.perf_counter() - t0
+
+    def convert() -> float:
         shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
         run(ConvertConfig(tuple(files), out))
-        best_convert = min(best_convert, time.perf_counter() - t0)
-    store_bytes = sum(p.stat().st_size for p in (workdir / "convert-store").rglob("*") if p.is_file())
+        return time.perf_counter() - t0
+
+    t = alternate({"read": read, "convert": convert}, repeats)  # alternating rounds: the machines are shared
+    store_bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    r, c = t["read"], t["convert"]
     return {
         "files": ", ".join(f.name for f in files),
         "steps": steps,
+        "repeats": repeats,
         "hdf5_MB": size / 1e6,
         "store_MB": store_bytes / 1e6,
-        "h5py_read_s": best_read,
-        "h5py_read_steps_per_s": steps / best_read,
-        "convert_s": best_convert,
-        "convert_steps_per_s": steps / best_convert,
-        "convert_MB_per_s": size / 1e6 / best_convert,
-        "convert_time_vs_plain_read": best_convert / best_read,
+        "h5py_read_s": r["median"],
+        "h5py_read_s_best": r["min"],
+        "h5py_read_steps_per_s": steps / r["median"],
+        "convert_s": c["median"],
+        "convert_s_best": c["min"],
+        "convert_steps_per_s": steps / c["median"],
+        "convert_MB_per_s": size / 1e6 / c["median"],
+        "convert_time_vs_plain_read": c["median"] / r["median"],
+        "convert_time_vs_plain_read_of_best": c["min"] / r["min"],
     }
+
+
+def plain_h5py_read_all(files: list[Path]) -> int:
+    return sum(plain_h5py_read(f) for f in files)

@@ -6,19 +6,19 @@
 - `bench_train`: training throughput (forward + backward + AdamW step) of our Policy vs Hugging Face
   `transformers.DecisionTransformerModel` at the same sizes, batch and context. `transformers` is optional.
 
-Run: `python -m benchmarks.bench_learn` (prints a markdown table). Times are the best of several repeats:
-the machines are shared, and the minimum is the least disturbed measurement.
+Run: `python -m benchmarks.bench_learn` (prints a markdown table). Each side is timed `repeats` times,
+alternating with the others (benchmarks/timing.py); figures are medians, `_best` ones minimums.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
 
+from benchmarks.timing import alternate, per_call
 from dtdata.learn.model import SIZES, ModelConfig, Policy
 from dtdata.learn.windows import EpisodeArrays, Normalizer, Windows, WindowSampler, returns_to_go, to_torch
 
@@ -36,19 +36,6 @@ def synthetic_data(
         rewards=rng.random(total).astype(np.float32),
         offsets=np.arange(0, total + 1, length, dtype=np.int64),
     )
-
-
-def best_time(fn: Callable[[], object], repeats: int, number: int) -> float:
-    """Seconds per call: the best of `repeats` timings of `number` calls."""
-    fn()  # warm-up (twice: some libraries build caches on the first call)
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(number):
-            fn()
-        best = min(best, (time.perf_counter() - start) / number)
-    return best
 
 
 # robomimic's low-dim Lift observation: object (10), robot0_eef_pos (3), robot0_eef_quat (4),
@@ -152,28 +139,43 @@ def bench_sampler(
     batch_size: int = 256,
     repeats: int = 5,
 ) -> dict:
+    """Both samplers on the same workload: windows at uniformly drawn steps of all episodes (global indices),
+    checked identical first; then timed alternating with a training step, `repeats` rounds each."""
     data = synthetic_data(n_episodes, length, state_dim, act_dim)
     norm = Normalizer.from_data(data.states)
     ours = WindowSampler(data, context, 0.01, norm, seed=0)
     obs_keys = LIFT_OBS_KEYS if state_dim == sum(LIFT_OBS_KEYS.values()) else {"state": state_dim}
     reference = PerItemSampler(data, context, 0.01, norm, obs_keys)
+
+    def reference_batch() -> Windows:
+        episode, end = ours.draw(batch_size)
+        return reference.windows_at(data.offsets[episode] + end)  # the same draw, as global step indices
+
     episode, end = ours.draw(batch_size)
+    assert len(np.unique(episode)) > 1
     fast, slow = ours.windows_at(episode, end), reference.windows_at(data.offsets[episode] + end)
     for name in ("states", "actions", "prev_actions", "rtg", "timesteps", "mask"):
         np.testing.assert_allclose(getattr(fast, name), getattr(slow, name), rtol=1e-6, err_msg=name)
-    t_ours = best_time(lambda: ours.sample(batch_size), repeats, 20)
-    t_ref = best_time(lambda: reference.windows_at(ours.draw(batch_size)[1]), repeats, 2)
     torch.manual_seed(0)
     policy = Policy(ModelConfig(state_dim, act_dim, context, **SIZES["small"], head="gmm"))
     batch = to_torch(ours.sample(batch_size))
-    t_step = best_time(_train_step(policy, lambda: policy.loss(batch)), max(repeats // 2, 2), 2)
+    t = alternate({
+        "ours": per_call(lambda: ours.sample(batch_size), 20),
+        "reference": per_call(reference_batch, 2),
+        "train_step": per_call(_train_step(policy, lambda: policy.loss(batch)), 2),
+    }, repeats)
     return {
         "data": f"{n_episodes} episodes x {length} steps, state {state_dim}, K={context}, batch {batch_size}",
-        "ours_windows_per_s": batch_size / t_ours,
-        "reference_windows_per_s": batch_size / t_ref,
-        "speedup": t_ref / t_ours,
-        "train_step_ms": 1e3 * t_step,
-        "sampler_pct_of_train_step": 100 * t_ours / t_step,
+        "repeats": repeats,
+        "ours_windows_per_s": batch_size / t["ours"]["median"],
+        "ours_windows_per_s_best": batch_size / t["ours"]["min"],
+        "reference_windows_per_s": batch_size / t["reference"]["median"],
+        "reference_windows_per_s_best": batch_size / t["reference"]["min"],
+        "speedup": t["reference"]["median"] / t["ours"]["median"],
+        "speedup_of_best": t["reference"]["min"] / t["ours"]["min"],
+        "train_step_ms": 1e3 * t["train_step"]["median"],
+        "train_step_ms_best": 1e3 * t["train_step"]["min"],
+        "sampler_pct_of_train_step": 100 * t["ours"]["median"] / t["train_step"]["median"],
     }
 
 
@@ -207,7 +209,7 @@ def bench_train(
     state_dim: int = 19,
     act_dim: int = 7,
     size: str = "small",
-    repeats: int = 3,
+    repeats: int = 5,
     number: int = 5,
 ) -> dict:
     """Tokens/s of one training step; `interleaved` has 3 tokens per step like HF's DT, `stacked` 1."""
@@ -241,19 +243,22 @@ def bench_train(
         "setup": f"{size} (d_model {SIZES[size]['d_model']}, {SIZES[size]['n_layer']} layers, "
         f"4 heads), batch {batch_size}, K={context}, threads {torch.get_num_threads()}"
     }
-    seconds = {name: float("inf") for name in steps}
-    for _ in range(repeats):  # alternate models so that a noisy neighbour hits them all alike
-        for name, (step, _) in steps.items():
-            seconds[name] = min(seconds[name], best_time(step, 1, number))
+    # alternate models so that a noisy neighbour hits them all alike; min and median of `repeats` rounds
+    t = alternate({name: per_call(step, number) for name, (step, _) in steps.items()}, repeats)
+    results["repeats"] = repeats
     for name, (_, n_tok) in steps.items():
-        results[f"{name}_tokens_per_s"] = batch_size * context * n_tok / seconds[name]
-        results[f"{name}_timesteps_per_s"] = batch_size * context / seconds[name]
-        results[f"{name}_step_ms"] = 1e3 * seconds[name]
+        results[f"{name}_tokens_per_s"] = batch_size * context * n_tok / t[name]["median"]
+        results[f"{name}_timesteps_per_s"] = batch_size * context / t[name]["median"]
+        results[f"{name}_step_ms"] = 1e3 * t[name]["median"]
+        results[f"{name}_step_ms_best"] = 1e3 * t[name]["min"]
     if hf is None:
         results["hf-decision-transformer"] = SKIPPED_HF
     else:
         results["ours-interleaved_vs_hf_speed"] = (
-            seconds["hf-decision-transformer"] / seconds["ours-interleaved"]
+            t["hf-decision-transformer"]["median"] / t["ours-interleaved"]["median"]
+        )
+        results["ours-interleaved_vs_hf_speed_of_best"] = (
+            t["hf-decision-transformer"]["min"] / t["ours-interleaved"]["min"]
         )
     return results
 

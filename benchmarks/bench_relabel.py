@@ -4,7 +4,8 @@ The reference does what robomimic's dataset_states_to_obs.py does per demo: a fu
 with the model XML (reset_from_xml_string + sim.reset) and the first state, then per state set-state +
 forward, full observation extraction, reward and success. dtdata is `dtdata relabel` as a user runs it (store
 reads, model loads, replay, Parquet writes, manifest commit), 1 and 2 workers. Every timed run is a fresh
-process, timed from start to exit: imports and env construction count for both sides alike.
+process, timed from start to exit: imports and env construction count for both sides alike. The three are
+timed in alternating rounds (benchmarks/timing.py) and reported by median and minimum.
 """
 
 from __future__ import annotations
@@ -95,8 +96,10 @@ def profile_relabel(store_path: Path, workdir: Path) -> str:
     return s.getvalue()
 
 
-def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0) -> dict[str, Any]:
-    """Generate an MG file, convert it, then time the reference and dtdata (1 and 2 workers) on it."""
+def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
+    """Generate an MG file, convert it, then time the reference and dtdata (1 and 2 workers) on it, `repeats`
+    rounds alternating the three; each side's min and median."""
+    from benchmarks.timing import alternate, ratio
     from dtdata.pipelines.convert import ConvertConfig
     from dtdata.pipelines.convert import run as convert
     from dtdata.pipelines.generate import GenerateConfig
@@ -108,18 +111,35 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0) -> dict[str, Any]
     store = workdir / "store"
     shutil.rmtree(store, ignore_errors=True)
     convert(ConvertConfig((files["mg"],), store))
-    seconds, stdout = _timed([sys.executable, "-m", "benchmarks.bench_relabel", "--reference", str(store)])
-    ref = {**json.loads(stdout), "seconds": seconds}
-    ref["states_per_s"] = ref["states"] / seconds
-    one = dtdata_relabel(store, workdir, workers=1)
-    two = dtdata_relabel(store, workdir, workers=2)
+    counts: dict[str, Any] = {}
+
+    def reference() -> float:
+        seconds, stdout = _timed([sys.executable, "-m", "benchmarks.bench_relabel", "--reference", str(store)])
+        counts["reference"] = json.loads(stdout)
+        return seconds
+
+    def dtdata(workers: int) -> float:
+        done = dtdata_relabel(store, workdir, workers=workers)
+        counts["dtdata"] = done
+        return done["seconds"]
+
+    t = alternate({"reference": reference, "dtdata_1": lambda: dtdata(1), "dtdata_2": lambda: dtdata(2)}, repeats)
+    states = counts["dtdata"]["states"]
+    assert counts["reference"]["states"] == states
+    for side in t.values():
+        side["states_per_s"] = states / side["median"]
+        side["states_per_s_best"] = states / side["min"]
+    speedup, scaling = ratio(t["reference"], t["dtdata_1"]), ratio(t["dtdata_1"], t["dtdata_2"])
     return {
         "file": files["mg"].name,
-        "reference": ref,
-        "dtdata_1": one,
-        "dtdata_2": two,
-        "speedup_vs_reference": one["states_per_s"] / ref["states_per_s"],
-        "scaling_2_vs_1": two["states_per_s"] / one["states_per_s"],
+        "episodes": counts["dtdata"]["episodes"],
+        "states": states,
+        "repeats": repeats,
+        **t,
+        "speedup_vs_reference": speedup["median"],
+        "speedup_vs_reference_of_best": speedup["min"],
+        "scaling_2_vs_1": scaling["median"],
+        "scaling_2_vs_1_of_best": scaling["min"],
         "profile": profile_relabel(store, workdir),
     }
 
@@ -128,6 +148,8 @@ if __name__ == "__main__":
     if sys.argv[1:2] == ["--reference"]:  # one fresh process per timed run: see bench_relabel
         print(json.dumps(reference_relabel(Path(sys.argv[2]))))
         sys.exit(0)
-    res = bench_relabel(Path(sys.argv[1] if len(sys.argv) > 1 else "bench-out/relabel"))
+    res = bench_relabel(Path(sys.argv[1] if len(sys.argv) > 1 else "bench-out/relabel"),
+                        mg=int(sys.argv[2]) if len(sys.argv) > 2 else 120,
+                        repeats=int(sys.argv[3]) if len(sys.argv) > 3 else 3)
     print(json.dumps({k: v for k, v in res.items() if k != "profile"}, indent=1))
     print(res["profile"])

@@ -1,7 +1,8 @@
 """`make bench`: every benchmark in one run, written to BENCHMARKS.md as ratios against references.
 
-Each benchmark times dtdata and its reference in the same process, on the same data, alternating where it can:
-the machines are shared and timings move ±30% from run to run, so only the ratios are meant to be compared.
+Each benchmark times dtdata and its reference on the same data, in alternating rounds (benchmarks/timing.py),
+and reports each side's median and minimum: the machines are shared and timings move ±30% from run to run,
+so only the ratios are meant to be compared.
 """
 
 from __future__ import annotations
@@ -31,19 +32,20 @@ def _relabel_section(r: dict[str, Any]) -> str:
     return "\n".join([
         "## Relabel (replay of recorded states)",
         "",
-        f"Generated Lift MG file ({one['episodes']} episodes, {one['states']} states). The reference does what",
+        f"Generated Lift MG file ({r['episodes']} episodes, {r['states']} states). The reference does what",
         "robomimic's dataset_states_to_obs.py does: per demo a full env.reset() and an XML reset_to, per state",
         "set-state + forward + full observation extraction + reward + success. dtdata is `dtdata relabel` as a",
         "user runs it (store reads, env build, model loads, replay with fidelity checks, Parquet writes, commit;",
-        "all three rewards). Each is a fresh process timed from start to exit, imports and env builds included.",
+        "all three rewards). Each is a fresh process timed from start to exit, imports and env builds included;",
+        f"the three alternate for {r['repeats']} rounds. Ratios are of the medians (of the minimums in brackets).",
         "",
-        "| run | seconds | states/s | ratio |",
-        "|---|---|---|---|",
-        f"| reference, 1 process | {ref['seconds']:.2f} | {ref['states_per_s']:,.0f} | 1.0 |",
-        f"| dtdata, 1 worker | {one['seconds']:.2f} | {one['states_per_s']:,.0f} | "
-        f"{r['speedup_vs_reference']:.1f}x the reference |",
-        f"| dtdata, 2 workers | {two['seconds']:.2f} | {two['states_per_s']:,.0f} | "
-        f"{r['scaling_2_vs_1']:.2f}x 1 worker |",
+        "| run | seconds, median | best | states/s (median) | ratio |",
+        "|---|---|---|---|---|",
+        f"| reference, 1 process | {ref['median']:.2f} | {ref['min']:.2f} | {ref['states_per_s']:,.0f} | 1.0 |",
+        f"| dtdata, 1 worker | {one['median']:.2f} | {one['min']:.2f} | {one['states_per_s']:,.0f} | "
+        f"{r['speedup_vs_reference']:.1f}x ({r['speedup_vs_reference_of_best']:.1f}x) the reference |",
+        f"| dtdata, 2 workers | {two['median']:.2f} | {two['min']:.2f} | {two['states_per_s']:,.0f} | "
+        f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         "",
         "Where dtdata's single-worker time goes (cProfile, top functions by own time):",
         "",
@@ -62,24 +64,30 @@ def _relabel_section(r: dict[str, Any]) -> str:
 
 def _targets(results: dict[str, Any]) -> str:
     """Each measured ratio beside the target it was built for, met or not."""
+    relabel, sampler, train = results["relabel"], results["sampler"], results["train"]
     rows = [
-        ("relabel, 1 worker vs robomimic-style reference", results["relabel"]["speedup_vs_reference"], 10.0),
-        ("relabel, 2 workers vs 1", results["relabel"]["scaling_2_vs_1"], 1.7),
-        ("window sampler vs per-item reference", results["sampler"]["speedup"], 30.0),
-        ("training step, interleaved vs Hugging Face DT", results["train"].get("ours-interleaved_vs_hf_speed"), 1.0),
+        ("relabel, 1 worker vs robomimic-style reference", relabel["speedup_vs_reference"],
+         relabel["speedup_vs_reference_of_best"], 10.0),
+        ("relabel, 2 workers vs 1", relabel["scaling_2_vs_1"], relabel["scaling_2_vs_1_of_best"], 1.7),
+        ("window sampler vs per-item reference", sampler["speedup"], sampler["speedup_of_best"], 30.0),
+        ("training step, interleaved vs Hugging Face DT", train.get("ours-interleaved_vs_hf_speed"),
+         train.get("ours-interleaved_vs_hf_speed_of_best"), 1.0),
     ]
-    lines = ["| measure | ratio | target | |", "|---|---|---|---|"]
-    for name, ratio, target in rows:
+    lines = ["Ratios of medians, and of minimums, over alternating rounds of both sides.", "",
+             "| measure | ratio (median) | ratio (best) | target | |", "|---|---|---|---|---|"]
+    for name, ratio, best, target in rows:
         if ratio is None:
-            lines.append(f"| {name} | skipped | {target:g}x | |")
+            lines.append(f"| {name} | skipped | | {target:g}x | |")
         else:
-            lines.append(f"| {name} | {ratio:.2f}x | {target:g}x | {'met' if ratio >= target else 'missed'} |")
-    pct = results["sampler"]["sampler_pct_of_train_step"]
-    lines.append(f"| sampler share of a training step | {pct:.2f}% | < 5% | {'met' if pct < 5 else 'missed'} |")
+            lines.append(f"| {name} | {ratio:.2f}x | {best:.2f}x | {target:g}x | "
+                         f"{'met' if ratio >= target else 'missed'} |")
+    pct = sampler["sampler_pct_of_train_step"]
+    lines.append(f"| sampler share of a training step | {pct:.2f}% | | < 5% | {'met' if pct < 5 else 'missed'} |")
     if "inspect" in results:
-        s100 = results["inspect"]["dtdata_s_per_100_episodes"]
-        lines.append(f"| inspect, s per 100 episodes of 200 steps | {s100:.2f} s | < 2 s | "
-                     f"{'met' if s100 < 2 else 'missed'} |")
+        ins = results["inspect"]
+        s100 = ins["dtdata_s_per_100_episodes"]
+        lines.append(f"| inspect (CLI, end to end), s per 100 episodes of 200 steps | {s100:.2f} s | "
+                     f"{ins['dtdata_s_per_100_episodes_best']:.2f} s | < 2 s | {'met' if s100 < 2 else 'missed'} |")
     return "\n".join(lines)
 
 
@@ -88,6 +96,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     parser.add_argument("--workdir", type=Path, default=Path("bench-out"))
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
+    parser.add_argument("--repeats", type=int, default=3, help="alternating rounds of each timed comparison")
+    parser.add_argument("--tiny", action="store_true", help="tiny sizes: check that the benchmarks run")
     parser.add_argument("--from-results", type=Path, help="rewrite the report from a results.json, measuring nothing")
     args = parser.parse_args()
     if args.from_results:
@@ -97,19 +107,24 @@ def main() -> None:
     from benchmarks.bench_relabel import bench_relabel
 
     t0 = time.time()
+    n = args.repeats
+    tiny = args.tiny
     results: dict[str, Any] = {}
-    results["relabel"] = bench_relabel(args.workdir / "relabel", mg=args.mg)
+    results["relabel"] = bench_relabel(args.workdir / "relabel", mg=3 if tiny else args.mg, repeats=n)
     from benchmarks.bench_convert import bench_convert
 
-    results["convert"] = bench_convert([args.workdir / "relabel" / "data" / "lift_mg.hdf5"], args.workdir)
-    results["sampler"] = bench_sampler()
-    results["train"] = bench_train()
+    results["convert"] = bench_convert([args.workdir / "relabel" / "data" / "lift_mg.hdf5"], args.workdir, repeats=n)
+    sampler_size = dict(n_episodes=10, length=30, batch_size=16) if tiny else {}
+    results["sampler"] = bench_sampler(repeats=max(n, 5) if not tiny else n, **sampler_size)
+    results["train"] = bench_train(repeats=max(n, 5) if not tiny else n,
+                                   **(dict(batch_size=4, context=4, number=1) if tiny else {}))
     try:
         from benchmarks.bench_inspect import bench_inspect
     except ImportError:
         bench_inspect = None
     if bench_inspect is not None:
-        results["inspect"] = bench_inspect(args.workdir / "inspect")
+        size = dict(episodes=6, length=30) if tiny else {}
+        results["inspect"] = bench_inspect(args.workdir / "inspect", repeats=n, **size)
     results["seconds"] = time.time() - t0
     (args.workdir / "results.json").write_text(json.dumps(results, indent=1, default=str))
     write_report(results, args.out, seconds=results["seconds"])
@@ -133,7 +148,8 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         "## Convert",
         "",
         "`dtdata convert` of the same MG file (store writes, manifest and commit included) beside a plain h5py",
-        "read of every dataset of every demo, best of 3 each.",
+        f"read of every dataset of every demo, {results['convert'].get('repeats', 3)} alternating rounds; medians",
+        "(`_best`: minimums).",
         "",
         _table(results["convert"]),
         "",
@@ -141,19 +157,24 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         "",
         "dtdata's vectorised sampler against a per-item sampler built as robomimic's SequenceDataset builds",
         "windows (index -> episode and offset, slice each obs key, pad, one dict per item, np.stack collate);",
-        "both produce identical windows (checked before timing).",
+        "both produce identical windows (checked before timing). Both build windows at the same uniformly drawn",
+        "steps of all episodes (global step indices), alternating with a training step for",
+        f"{results['sampler'].get('repeats', 5)} rounds; medians (`_best`: minimums).",
         "",
         _table(results["sampler"]),
         "",
         "## Training step",
         "",
         "Forward + backward + AdamW step; `interleaved` has 3 tokens per step like Hugging Face's",
-        "DecisionTransformerModel (GPT-2), `stacked` 1.",
+        "DecisionTransformerModel (GPT-2), `stacked` 1. The models alternate for",
+        f"{results['train'].get('repeats', 5)} rounds; medians (`_best`: minimums).",
         "",
         _table(results["train"]),
     ]
     if "inspect" in results:
-        sections += ["", "## Inspect (rerun logging)", "", _table(results["inspect"])]
+        from benchmarks.bench_inspect import inspect_section
+
+        sections += ["", inspect_section(results["inspect"])]
     out.write_text("\n".join(sections) + "\n")
 
 
