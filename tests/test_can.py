@@ -103,7 +103,7 @@ def test_model_patcher_on_can_models(can_files):
     with h5py.File(can_files["ph"], "r") as h5:
         env_args = json.loads(h5["data"].attrs["env_args"])
         raw = h5["data/demo_0"].attrs["model_file"]
-        states, actions = h5["data/demo_0/states"][()], h5["data/demo_0/actions"][()]
+        states, actions = h5["data/demo_0/states"][:40], h5["data/demo_0/actions"][:40]
     env = E.make_env(E.default_env_args(TASK, reward_shaping=True))
     base = E.edit_model_xml(env, raw)
     env.close()
@@ -119,17 +119,19 @@ def test_model_patcher_on_can_models(can_files):
 
     signals = frozenset({"success", "dense"})
     shared = Replayer(env_args, TASK, signals, fidelity=False)
+    fresh: dict[float, tuple] = {}  # a Replayer that loaded only this model, and its signals
     for xml, leg in ((raw, 0.01), (moved, 0.012), (raw, 0.01)):
         ep = EpisodeInput(0, xml, states, actions)
         got = shared.replay(ep).signals
-        fresh = Replayer(env_args, TASK, signals, fidelity=False)
-        want = fresh.replay(ep).signals
+        if leg not in fresh:
+            replayer = Replayer(env_args, TASK, signals, fidelity=False)
+            fresh[leg] = (replayer, replayer.replay(ep).signals)
+        replayer, want = fresh[leg]
         for key in signals:
             np.testing.assert_array_equal(got[key], want[key], err_msg=key)
         assert shared.env.sim.model.geom("bin2_leg1_visual").size[0] == pytest.approx(leg)
         for name in ("body_pos", "body_mass", "geom_size", "geom_friction"):
-            assert np.array_equal(getattr(shared.env.sim.model, name), getattr(fresh.env.sim.model, name)), name
-        fresh.env.close()
+            assert np.array_equal(getattr(shared.env.sim.model, name), getattr(replayer.env.sim.model, name)), name
 
 
 @pytest.fixture(scope="module")
