@@ -63,6 +63,12 @@ def _attrs(obj: h5py.HLObject) -> dict:
     return {k: (v.tobytes() if isinstance(v, np.ndarray) else v) for k, v in obj.attrs.items()}
 
 
+def _datasets(group: h5py.Group) -> list[str]:
+    names: list[str] = []
+    group.visititems(lambda k, v: names.append(k) if isinstance(v, h5py.Dataset) else None)
+    return names
+
+
 def final_step_differences(ours: Path, theirs: Path) -> list[str]:
     """Every difference between the two files, except on each demo's final step (next_obs, rewards, dones
     of the last row), where robomimic steps from a stale controller and dtdata keeps the true s_N."""
@@ -88,9 +94,7 @@ def final_step_differences(ours: Path, theirs: Path) -> list[str]:
             ga, gb = a["data"][demo], b["data"][demo]
             if _attrs(ga) != _attrs(gb):
                 diffs.append(f"{demo} attrs {sorted(_attrs(ga))} vs {sorted(_attrs(gb))}")
-            keys_a, keys_b = [], []
-            ga.visititems(lambda k, v: keys_a.append(k) if isinstance(v, h5py.Dataset) else None)
-            gb.visititems(lambda k, v: keys_b.append(k) if isinstance(v, h5py.Dataset) else None)
+            keys_a, keys_b = _datasets(ga), _datasets(gb)
             if sorted(keys_a) != sorted(keys_b):
                 diffs.append(f"{demo}: datasets {sorted(set(keys_a) ^ set(keys_b))} in one file only")
             for key in sorted(set(keys_a) & set(keys_b)):
