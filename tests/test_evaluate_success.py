@@ -60,12 +60,12 @@ def expert_actions(spec: RO.RolloutSpec, seed: int, task: str = "lift") -> tuple
 
     env = sim.make_env(spec.env_args, reward_shaping=True, seed=0)
     ep = RO.EpisodeRollout(seed=seed, target_return=0.0)
-    RO._begin(env, ep)
+    RO._begin(env, ep, spec.obs_mode)
     policy = scripted.PickPolicy(scripted.EXPERT, np.random.default_rng(seed), scripted.task_geometry(env, task))
     first = None
     while ep.length < spec.horizon and (first is None or ep.length < first + AFTER):
         action = policy.act(*scripted.task_inputs(env, task)).astype(np.float32).astype(np.float64)
-        RO._step(env, ep, action)
+        RO._step(env, ep, action, spec.obs_mode)
         if first is None and ep.success[-1]:
             first = ep.length
     env.close()
