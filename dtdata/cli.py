@@ -103,15 +103,17 @@ def convert(
     files: Annotated[list[Path], typer.Argument(help="robomimic HDF5 files (MG, PH, MH).")],
     out_store: Annotated[Path, typer.Option("--out", help="Store folder (created, or merged into).")],
     source: Annotated[str, typer.Option(help="auto, ph, mh or mg.")] = "auto",
+    force: Annotated[bool, typer.Option(help="Convert files again even when the store holds them unchanged.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Convert robomimic HDF5 files into a partitioned Parquet store, losslessly."""
+    """Convert robomimic HDF5 files into a partitioned Parquet store, losslessly (unchanged files are skipped)."""
     from dtdata.pipelines import convert as pipeline
 
     with _progress(not as_json) as progress:
-        result = _call(lambda: pipeline.run(pipeline.ConvertConfig(tuple(files), out_store, source), progress))
+        result = _call(lambda: pipeline.run(pipeline.ConvertConfig(tuple(files), out_store, source, force=force), progress))
     rows = [
-        {**f.__dict__, "steps_per_s": f.steps / f.seconds, "mb_per_s": f.bytes_read / 1e6 / f.seconds}
+        {**f.__dict__, "steps_per_s": f.steps / f.seconds if f.seconds else 0.0,
+         "mb_per_s": f.bytes_read / 1e6 / f.seconds if f.seconds else 0.0}
         for f in result.files
     ]
     if as_json:
@@ -120,7 +122,8 @@ def convert(
     cols = ["file", "task", "source", "episodes", "steps", "steps/s", "MB/s", "replaced"]
     out.print(_table(f"converted into {result.store}", cols, [
         [r["file"], r["task"], r["source"], r["episodes"], r["steps"], f"{r['steps_per_s']:,.0f}",
-         f"{r['mb_per_s']:.1f}", "yes" if r["replaced"] else "no"] for r in rows
+         f"{r['mb_per_s']:.1f}", "skipped (unchanged)" if r["skipped"] else "yes" if r["replaced"] else "no"]
+        for r in rows
     ]))
 
 
@@ -220,7 +223,8 @@ def info(
     out.print(_table("rewards", ["task", "reward", "definition"], rewards) if rewards else "rewards: as recorded only")
     if result.selections:
         out.print(_table("selections", ["name", "episodes", "steps", "definition"], [
-            [k, v.get("episodes"), v.get("steps"), v.get("definition")] for k, v in result.selections.items()
+            [k, v.get("episodes"), v.get("steps"), v.get("definition") + (f" (stale: {v['stale']})" if v.get("stale") else "")]
+            for k, v in result.selections.items()
         ]))
 
 

@@ -1,9 +1,10 @@
 """The Parquet store: manifest, episodes, models and steps tables, and all-or-nothing transactions.
 
 Every change goes through a `Transaction`: the task folders it touches are built in a staging folder beside
-them (unchanged files hard-linked, never rewritten), then swapped in and the manifest written last. A
-`COMMITTED` marker in the staging folder makes the swap restartable: opening a store rolls an interrupted
-commit forward, and discards a staging folder that never reached its marker.
+them (unchanged files hard-linked, never rewritten), then, under the store's lock, re-based onto whatever
+other commands committed meanwhile and swapped in as new snapshots, the manifest naming them written last
+(io/commit.py). A `COMMITTED` marker in the staging folder makes the swap restartable: opening a store rolls an
+interrupted commit forward, and discards a staging folder whose writer is gone.
 """
 
 from __future__ import annotations
@@ -25,18 +26,14 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io import commit as C
+from dtdata.io import rebase as RB
+from dtdata.io.commit import write_json_atomic
 
 log = logging.getLogger(__name__)
 
-_STAGING_PREFIX = ".staging-"
-_TRASH = "trash"
-_COMMITTED = "COMMITTED"
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
-    os.replace(tmp, path)
+#: a steps part staged before its final name is known (chosen at commit, among the parts committed then)
+PENDING_PART = "pending-"
 
 
 def new_manifest() -> dict[str, Any]:
@@ -66,7 +63,7 @@ class Store:
     @classmethod
     def open(cls, path: str | Path) -> Store:
         path = Path(path)
-        _recover(path)
+        C.recover(path)
         mf = path / S.MANIFEST
         if not mf.is_file():
             raise StoreError(f"not a dtdata store (no {S.MANIFEST})", file=path)
@@ -89,7 +86,7 @@ class Store:
         path = Path(path)
         if path.exists() and not path.is_dir():
             raise StoreError("exists and is not a folder", file=path)
-        _recover(path)
+        C.recover(path)
         if (path / S.MANIFEST).exists():
             return cls.open(path)
         if path.exists() and any(p for p in path.iterdir() if not p.name.startswith(".")):
@@ -113,6 +110,15 @@ class Store:
             raise StoreError(f"holds {len(self.tasks)} tasks ({', '.join(self.tasks)}); name one", file=self.path)
         return self.tasks[0]
 
+    def task_dir(self, task: str) -> Path:
+        """The folder of the task's snapshot this store object reads (the manifest it opened names it)."""
+        return C.task_dir(self.path, self.manifest, task)
+
+    def resolve(self, rel: str | Path) -> Path:
+        """A store-relative path (`<task>/...`) in the snapshot this store object reads."""
+        task, _, rest = Path(rel).as_posix().partition("/")
+        return self.task_dir(task) / rest if rest else self.task_dir(task)
+
     def column_specs(self, task: str) -> dict[str, S.ColumnSpec]:
         return {c: S.ColumnSpec.from_dict(d) for c, d in self.task(task)["columns"].items()}
 
@@ -130,19 +136,19 @@ class Store:
         return [f for f in self.task(task)["files"] if sources is None or f["source"] in sources]
 
     def part_paths(self, task: str, sources: Sequence[str] | None = None) -> list[Path]:
-        return [self.path / f["part"] for f in self.files(task, sources)]
+        return [self.resolve(f["part"]) for f in self.files(task, sources)]
 
     def episodes(self, task: str, columns: Sequence[str] | None = None):
         """The episodes table of a task as a polars DataFrame."""
         import polars as pl
 
-        path = self.path / task / S.EPISODES_FILE
+        path = self.task_dir(task) / S.EPISODES_FILE
         if not path.exists():
-            raise StoreError("missing episodes table", file=path)
+            raise StoreError("missing episodes table", file=self.path / task / S.EPISODES_FILE)
         return pl.read_parquet(path, columns=list(columns) if columns else None)
 
     def episodes_arrow(self, task: str) -> pa.Table:
-        return pq.read_table(self.path / task / S.EPISODES_FILE)
+        return pq.read_table(self.task_dir(task) / S.EPISODES_FILE)
 
     def model_xml(self, task: str, sha256: str) -> str:
         return self.model_xmls(task, [sha256])[sha256]
@@ -151,7 +157,7 @@ class Store:
         """Model XMLs by sha256, in one filtered read (Lift has one model per episode)."""
         want = sorted(set(shas))
         path = self.path / task / S.MODELS_FILE
-        table = pq.read_table(path, filters=[("model_sha256", "in", want)])
+        table = pq.read_table(self.task_dir(task) / S.MODELS_FILE, filters=[("model_sha256", "in", want)])
         found = dict(zip(table["model_sha256"].to_pylist(), table["model_xml"].to_pylist(), strict=True))
         missing = [s for s in want if s not in found]
         if missing:
@@ -183,44 +189,74 @@ class Store:
 
     def iter_part_row_groups(self, part: str | Path, columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
         """A part file's row groups in order; each holds whole episodes."""
-        pf = pq.ParquetFile(self.path / part)
+        pf = pq.ParquetFile(self.resolve(part))
         for i in range(pf.num_row_groups):
             yield pf.read_row_group(i, columns=list(columns) if columns else None)
 
     # --- writing ---------------------------------------------------------------------------------------
 
-    def transaction(self) -> Transaction:
-        return Transaction(self)
+    def transaction(self, command: str = "a command") -> Transaction:
+        return Transaction(self, command)
 
 
 class Transaction:
-    """Stage changes to some task folders and the manifest; `commit()` swaps them in, all or nothing."""
+    """Stage changes to some task folders and the manifest; `commit()` swaps them in, all or nothing.
 
-    def __init__(self, store: Store) -> None:
+    `command` names the writer in the manifest's history, so a conflicting command can say who changed what.
+    """
+
+    def __init__(self, store: Store, command: str = "a command") -> None:
         self.store = store
+        self.command = command
+        self.base = copy.deepcopy(store.manifest)
         self.manifest = copy.deepcopy(store.manifest)
-        self.staging = store.path / f"{_STAGING_PREFIX}{uuid.uuid4().hex[:12]}"
+        self.id = uuid.uuid4().hex[:12]
+        self.staging = store.path / f"{C.STAGING_PREFIX}{self.id}"
         self.touched: set[str] = set()
+        self.read: dict[str, RB.Reads] = {}
+        self._base_index: dict[str, dict[str, tuple[int, int]]] = {}
+        self._new_store = not store.path.exists()
+        store.path.mkdir(parents=True, exist_ok=True)
+        self._lock: Any = C.staging_lock(self.staging)  # held while this transaction lives: its folder is in use
+        self._lock.acquire()
+        C.pin_bases(self.staging, self.base)
 
     def __enter__(self) -> Transaction:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None or self.staging.exists():
-            self.abort()
+        self.abort()
 
     def touch(self, task: str) -> Path:
         """Stage a task folder for changes: its current files are hard-linked into the staging copy."""
         dst = self.staging / task
         if task not in self.touched:
-            src = self.store.path / task
+            src = C.task_dir(self.store.path, self.base, task)
             self.staging.mkdir(parents=True, exist_ok=True)
             if src.exists():
-                shutil.copytree(src, dst, copy_function=_link_or_copy)
+                shutil.copytree(src, dst, copy_function=_link_or_copy, ignore=shutil.ignore_patterns(".*"))
+                if (src / S.EPISODES_FILE).exists():  # the base the episodes table is re-based from
+                    _link_or_copy(str(src / S.EPISODES_FILE), str(self._base_episodes(task)))
             else:
                 dst.mkdir(parents=True)
+            self._base_index[task] = RB.index(dst)
             self.touched.add(task)
         return dst
+
+    def reads(self, task: str, *, rows: bool = True, columns: Iterable[str] = (), files: Iterable[str] = ()) -> None:
+        """Declare what this transaction's result was computed from: a change there by another command
+        committed meanwhile makes the commit fail instead of re-basing. `files` are store-relative paths."""
+        r = self.read.setdefault(task, RB.Reads())
+        r.rows |= rows
+        r.columns |= set(columns)
+        r.files |= {Path(f).as_posix().partition("/")[2] for f in files}
+
+    def pending_part(self, task: str, source: str) -> str:
+        """A new steps part's path; it gets its final name (the first free part number) at commit."""
+        return S.steps_part_path(task, source, 0).replace("part-00000", f"{PENDING_PART}{uuid.uuid4().hex[:12]}")
+
+    def _base_episodes(self, task: str) -> Path:
+        return self.staging / f".base-{task}-{S.EPISODES_FILE}"
 
     def path_for(self, rel: str) -> Path:
         """A staged path to write to. An existing (hard-linked) file there is unlinked first, never truncated."""
@@ -240,9 +276,9 @@ class Transaction:
         return self.staging / rel
 
     def current(self, rel: str) -> Path:
-        """Where a file is now: its staged copy once the task is touched, else the store's."""
-        task = rel.split("/", 1)[0]
-        return self.staging / rel if task in self.touched else self.store.path / rel
+        """Where a file is now: its staged copy once the task is touched, else the base snapshot's."""
+        task, _, rest = rel.partition("/")
+        return self.staging / rel if task in self.touched else C.task_dir(self.store.path, self.base, task) / rest
 
     def set_step_columns(self, part: str, columns: dict[str, pa.ChunkedArray | pa.Array]) -> None:
         """Rewrite one steps part with these columns added (or replaced), aligned row for row with the part.
@@ -295,18 +331,83 @@ class Transaction:
             write_table_atomic(eps.drop_columns(drop), self.path_for(rel))
 
     def commit(self) -> Store:
-        self.store.path.mkdir(parents=True, exist_ok=True)
-        self.staging.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.staging / S.MANIFEST, self.manifest)
-        (self.staging / _TRASH).mkdir(exist_ok=True)
-        (self.staging / _COMMITTED).write_text("\n".join(sorted(self.touched)) + "\n")
-        _roll_forward(self.store.path, self.staging)
-        self.store.manifest = self.manifest
+        """Under the store's lock: re-base onto commits made meanwhile, then swap in (see io/commit.py)."""
+        root = self.store.path
+        lock = C.acquire_store_lock(root)
+        try:
+            C.recover_locked(root)
+            theirs = C.read_manifest(root) or self.base
+            final = self._rebase(theirs)
+            self.staging.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.staging / S.MANIFEST, final)
+            marker = {"tasks": {t: final["tasks"][t]["dir"] for t in sorted(self.touched)}}
+            (self.staging / C.COMMITTED).write_text(json.dumps(marker) + "\n")
+            C.roll_forward(root, self.staging)
+            shutil.rmtree(self.staging, ignore_errors=True)
+            C.collect(root, final)
+        finally:
+            lock.release()
+        self.store.manifest = final
+        self._close()
         return self.store
 
+    def _rebase(self, theirs: dict[str, Any]) -> dict[str, Any]:
+        try:
+            final = RB.merge_manifest(self.base, self.manifest, theirs)
+        except RB.Conflict as exc:
+            raise self._conflict(theirs, str(exc), str(exc).split(".")[1] if str(exc).startswith("tasks.") else None)
+        for task in sorted(self.touched):
+            before = self.base.get("tasks", {}).get(task, {}).get("version", 0)
+            now = theirs.get("tasks", {}).get(task, {})
+            if task in theirs.get("tasks", {}) and (now.get("version", 0), now.get("dir")) != (
+                    before, self.base.get("tasks", {}).get(task, {}).get("dir")):
+                base_eps = self._base_episodes(task)
+                try:
+                    RB.rebase_task(self.staging / task, C.task_dir(self.store.path, theirs, task),
+                                   self._base_index[task], base_eps if base_eps.exists() else None,
+                                   self.read.get(task, RB.Reads()))
+                except RB.Conflict as exc:
+                    raise self._conflict(theirs, f"{task}/{exc}", task) from None
+            self._name_pending_parts(task, final["tasks"][task])
+            version = max(before, now.get("version", 0)) + 1
+            C.record_commit(final["tasks"][task], version, self.command, f"{task}-{self.id}")
+        return final
+
+    def _conflict(self, theirs: dict[str, Any], what: str, task: str | None) -> StoreError:
+        since = self.base.get("tasks", {}).get(task, {}).get("version", 0) if task else 0
+        who = C.changed_by(theirs, task, since) if task else "another command"
+        return StoreError(f"{what} was changed by {who} while this command ran; nothing was written "
+                          "(run the command again)", file=self.store.path)
+
+    def _name_pending_parts(self, task: str, tm: dict[str, Any]) -> None:
+        for entry in tm["files"]:
+            if PENDING_PART not in Path(entry["part"]).name:
+                continue
+            used = {f["part"] for f in tm["files"]}
+            i = 0
+            while S.steps_part_path(task, entry["source"], i) in used:
+                i += 1
+            final = S.steps_part_path(task, entry["source"], i)
+            os.rename(self.staging / entry["part"], self.staging / final)
+            entry["part"] = final
+
     def abort(self) -> None:
-        if self.staging.exists() and not (self.staging / _COMMITTED).exists():
+        if self._lock is None:
+            return
+        if not (self.staging / C.COMMITTED).exists():
             shutil.rmtree(self.staging, ignore_errors=True)
+        self._close()
+        if self._new_store:
+            C.cleanup_new_store(self.store.path)
+
+    def _close(self) -> None:
+        if self._lock is None:
+            return
+        if not (self.staging / C.COMMITTED).exists():
+            shutil.rmtree(self.staging, ignore_errors=True)
+            Path(self._lock.lock_file).unlink(missing_ok=True)
+        self._lock.release()
+        self._lock = None
 
 
 def _link_or_copy(src: str, dst: str) -> None:
@@ -314,43 +415,6 @@ def _link_or_copy(src: str, dst: str) -> None:
         os.link(src, dst)
     except OSError:
         shutil.copy2(src, dst)
-
-
-def _roll_forward(root: Path, staging: Path) -> None:
-    tasks = [t for t in (staging / _COMMITTED).read_text().split() if t]
-    trash = staging / _TRASH
-    for task in tasks:
-        new = staging / task
-        if not new.exists():  # already swapped in by an earlier, interrupted roll-forward
-            continue
-        cur = root / task
-        if cur.exists():
-            os.rename(cur, trash / task)
-        os.rename(new, cur)
-    os.replace(staging / S.MANIFEST, root / S.MANIFEST) if (staging / S.MANIFEST).exists() else None
-    shutil.rmtree(staging, ignore_errors=True)
-
-
-def _recover(root: Path) -> None:
-    """Finish a commit that was interrupted after its marker; drop staging folders that never got one."""
-    if not root.is_dir():
-        return
-    for staging in sorted(root.glob(f"{_STAGING_PREFIX}*")):
-        if (staging / _COMMITTED).exists():
-            log.warning("finishing an interrupted commit in %s", staging)
-            _roll_forward(root, staging)
-        elif not _in_use(staging):
-            shutil.rmtree(staging, ignore_errors=True)
-
-
-def _in_use(staging: Path) -> bool:
-    """A staging folder younger than a minute may belong to a command still running."""
-    import time
-
-    try:
-        return time.time() - staging.stat().st_mtime < 60
-    except FileNotFoundError:
-        return False
 
 
 def to_arrow(arr: np.ndarray, width: int | None) -> pa.Array:

@@ -30,7 +30,7 @@ def store_stage(config: Any, stages: Any, progress: Any) -> tuple[Path, tuple[st
     store_path = Path(config.store) if config.store is not None else config.out / STORE_DIR
     with stages.stage("convert") as note:
         have = _converted_files(store_path)
-        todo = [p for p in config.inputs if have.get(p.name) != p.stat().st_size]
+        todo = [p for p in config.inputs if have.get(p.name) != convert.file_sha256(p)]
         if todo:
             convert.run(convert.ConvertConfig(tuple(todo), store_path), _bar(progress))
             note["detail"] = ", ".join(p.name for p in todo)
@@ -39,12 +39,12 @@ def store_stage(config: Any, stages: Any, progress: Any) -> tuple[Path, tuple[st
     return store_path, tuple(p.name for p in config.inputs)
 
 
-def _converted_files(store_path: Path) -> dict[str, int]:
-    """name -> size in bytes of every file converted into the store (empty if there is no store yet)."""
+def _converted_files(store_path: Path) -> dict[str, str | None]:
+    """name -> sha256 of every file converted into the store (empty if there is no store yet)."""
     if not (store_path / S.MANIFEST).exists():
         return {}
     store = Store.open(store_path)
-    return {f["name"]: f["bytes"] for t in store.tasks for f in store.files(t)}
+    return {f["name"]: f.get("sha256") for t in store.tasks for f in store.files(t)}
 
 
 def relabel_stage(config: Any, store: Store, task: str, stages: Any, progress: Any) -> Store:
@@ -93,18 +93,38 @@ def select_stage(config: Any, store: Store, task: str, stages: Any) -> tuple[str
     from dtdata.pipelines import select
 
     if config.top is None:
-        return config.select, store
+        return (config.select, store) if config.select is None else _fresh_selection(config.select, store, task, stages)
     name = selection_name(config)
     with stages.stage("select") as note:
         have = store.task(task).get("selections", {}).get(name)
         want = {"top": config.top, "by": config.top_by, "reward": config.reward,
                 "sources": list(config.sources) if config.sources is not None else None}
-        if have is not None and all(have.get(k) == v for k, v in want.items()):
+        if have is not None and all(have.get(k) == v for k, v in want.items()) \
+                and select.stale_reason(store.task(task), name) is None:
             note.update(status="reused", detail=f"{name}: {have.get('episodes')} episodes")
             return name, store
         result = select.run(select.SelectConfig(store.path, top=config.top, by=config.top_by, reward=config.reward,
                                                 name=name, sources=config.sources, task=task))
         note["detail"] = f"{name}: {sum(t.episodes for t in result.tasks)} episodes"
+    return name, Store.open(store.path)
+
+
+def _fresh_selection(name: str, store: Store, task: str, stages: Any) -> tuple[str, Store]:
+    """`--select NAME`: made again first when what it was made from has changed since."""
+    from dtdata.errors import DtdataError, StoreError
+    from dtdata.pipelines import select
+
+    reason = select.stale_reason(store.task(task), name)
+    if reason is None:
+        return name, store
+    with stages.stage("select") as note:
+        record = store.task(task)["selections"][name]
+        try:
+            result = select.run(select.config_of(store.path, name, record, task))
+        except DtdataError as exc:
+            raise StoreError(f"selection {name!r} is stale ({reason}) and cannot be made again: {exc}",
+                             file=store.path, field="--select") from exc
+        note["detail"] = f"{name} made again ({reason}): {sum(t.episodes for t in result.tasks)} episodes"
     return name, Store.open(store.path)
 
 

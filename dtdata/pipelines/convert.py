@@ -1,4 +1,9 @@
-"""`dtdata convert`: robomimic HDF5 files into the store, losslessly, in one all-or-nothing transaction."""
+"""`dtdata convert`: robomimic HDF5 files into the store, losslessly, in one all-or-nothing transaction.
+
+A file already converted with the same content (its sha256, kept in the manifest) is skipped, keeping its
+episode ids, relabelled rewards, quality and selections; `force` converts it again. A changed file replaces
+the episodes it brought before.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,7 @@ import json
 import logging
 import re
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +25,7 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io import robomimic as rm
+from dtdata.io import commit as C
 from dtdata.io.store import Store, Transaction, new_task_manifest, to_arrow, write_table_atomic
 
 log = logging.getLogger(__name__)
@@ -35,6 +42,7 @@ class ConvertConfig:
     out: Path
     source: str = "auto"
     batch_rows: int = 65_536  # a row group holds whole episodes, about this many rows
+    force: bool = False  # convert files again even when the store holds them unchanged
 
     def __post_init__(self) -> None:
         if not self.files:
@@ -59,6 +67,7 @@ class FileSummary:
     bytes_read: int
     seconds: float
     replaced: bool
+    skipped: bool = False  # already in the store with the same sha256
 
 
 @dataclass(frozen=True)
@@ -88,10 +97,17 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
 
     store = Store.open_or_create(config.out)
     summaries: list[FileSummary] = []
-    with store.transaction() as txn:
+    with store.transaction("convert") as txn:
         for path in config.files:
             path = Path(path)
             t0 = time.perf_counter()
+            sha = file_sha256(path)
+            same = None if config.force else _unchanged(store, path, sha)
+            if same is not None:
+                log.info("%s is in the store unchanged (sha256 %s): skipped", path.name, sha[:12])
+                summaries.append(FileSummary(path.name, same[0], same[1]["source"], same[1]["episodes"],
+                                             same[1]["steps"], 0, time.perf_counter() - t0, False, True))
+                continue
             with rm.RobomimicReader(path) as reader:
                 source = config.source if config.source != "auto" else detect_source(path, reader.meta)
                 if source is None:
@@ -101,9 +117,29 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
                     )
                 task = S.task_of(reader.meta.env_args["env_name"])
                 summaries.append(_convert_file(txn, reader, task, source, config, progress, t0))
+                txn.manifest["tasks"][task]["files"][-1]["sha256"] = sha
+        if all(s.skipped for s in summaries):
+            return ConvertResult(store=store.path, files=summaries)
         txn.manifest["provenance"]["converted_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         txn.commit()
     return ConvertResult(store=store.path, files=summaries)
+
+
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _unchanged(store: Store, path: Path, sha: str) -> tuple[str, dict[str, Any]] | None:
+    """(task, file entry) of a file the store holds with this content, under this name."""
+    for task in store.tasks:
+        for entry in store.files(task):
+            if entry["name"] == path.name and entry.get("sha256") == sha:
+                return task, entry
+    return None
 
 
 def _convert_file(
@@ -123,7 +159,8 @@ def _convert_file(
     if old is not None:
         tm["files"].remove(old)
         txn.remove(old["part"])
-    part = old["part"] if old is not None and old["source"] == source else _free_part(tm, task, source)
+    part = txn.pending_part(task, source)
+    tm["rows"] = uuid.uuid4().hex[:12]  # the episodes changed: selections made before are stale
     if tm["rewards"]:
         log.warning("task %s gained episodes: its relabelled rewards and quality are dropped; re-run relabel", task)
         tm["rewards"] = {}
@@ -134,7 +171,7 @@ def _convert_file(
     models: dict[str, str] = {}
     batch: list[pa.Table] = []
     batch_rows = steps = 0
-    next_id = int(txn.manifest.get("next_episode", 0))
+    next_id = C.reserve_episode_ids(txn.store.path, int(txn.manifest.get("next_episode", 0)), len(meta.demo_names))
     membership = _mask_membership(meta)
     try:
         for i, demo in enumerate(reader.iter_demos()):
@@ -164,14 +201,6 @@ def _convert_file(
     return FileSummary(
         path.name, task, source, len(ep_rows), steps, path.stat().st_size, time.perf_counter() - t0, old is not None
     )
-
-
-def _free_part(tm: dict[str, Any], task: str, source: str) -> str:
-    used = {f["part"] for f in tm["files"]}
-    i = 0
-    while S.steps_part_path(task, source, i) in used:
-        i += 1
-    return S.steps_part_path(task, source, i)
 
 
 def _specs_of(demo: rm.Demo) -> dict[str, S.ColumnSpec]:
@@ -314,13 +343,16 @@ def _write_episodes(txn: Transaction, task: str, file_name: str, rows: list[dict
 
 
 def _write_models(txn: Transaction, task: str, models: dict[str, str]) -> None:
+    """Add the file's models; drop those no episode uses any more (a replaced file's)."""
     staged = txn.touch(task) / S.MODELS_FILE
     have: dict[str, str] = {}
     if staged.exists():
         t = pq.read_table(staged)
         have = dict(zip(t["model_sha256"].to_pylist(), t["model_xml"].to_pylist(), strict=True))
-    if not set(models) - set(have):
+    used = set(pq.read_table(staged.with_name(S.EPISODES_FILE), columns=["model_sha256"])["model_sha256"].to_pylist())
+    keep = {k: v for k, v in {**have, **models}.items() if k in used}
+    if keep == have:
         return
-    have.update(models)
+    have = keep
     table = pa.table({"model_sha256": list(have), "model_xml": list(have.values())}, schema=S.MODELS_SCHEMA)
     write_table_atomic(table, txn.path_for(f"{task}/{S.MODELS_FILE}"))

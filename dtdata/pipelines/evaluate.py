@@ -307,7 +307,7 @@ def _convert_rollouts(h5: Path, store_path: Path, task: str, spec: Any, rollouts
     from dtdata.pipelines import convert
 
     store = Store.open_or_create(store_path)
-    with store.transaction() as txn, rm.RobomimicReader(h5) as reader:
+    with store.transaction("evaluate") as txn, rm.RobomimicReader(h5) as reader:
         # convert.run accepts only the dataset sources (ph, mh, mg); the file conversion itself is the same
         convert._convert_file(txn, reader, task, EVAL_SOURCE, convert.ConvertConfig((h5,), store_path), None,
                               time.perf_counter())

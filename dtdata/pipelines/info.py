@@ -111,7 +111,10 @@ def _store_info(store: Store) -> InfoResult:
                 masks[k] = masks.get(k, 0) + 1
         rewards[task] = dict(tm["rewards"])
         for name, sel in tm.get("selections", {}).items():
-            selections[f"{task}/{name}"] = sel
+            from dtdata.pipelines import select
+
+            stale = select.stale_reason(tm, name)
+            selections[f"{task}/{name}"] = {**sel, **({"stale": stale} if stale else {})}
     return InfoResult(store.path, "store", sources, columns, dict(sorted(masks.items())), rewards, selections, env)
 
 

@@ -86,7 +86,7 @@ def run(config: QualityConfig) -> QualityResult:
         raise StoreError("holds no tasks; run `dtdata convert` first", file=store.path)
     plan = {task: rewards_to_compute(store, task, config.rewards) for task in tasks}
     frames: dict[str, pl.DataFrame] = {}
-    with store.transaction() as txn:
+    with store.transaction("quality") as txn:
         for task, rewards in plan.items():
             frames[task] = compute_task(store, task, rewards)
             write_task(txn, task, frames[task], rewards)
@@ -166,6 +166,7 @@ def quality_columns(rewards: list[str], *, success: bool) -> list[str]:
 def write_task(txn: Transaction, task: str, frame: pl.DataFrame, rewards: list[str]) -> None:
     """Stage a task's quality columns and record which reward parameters they were computed with."""
     tm = txn.manifest["tasks"][task]
+    txn.reads(task, columns=[Q.LENGTH], files=[f["part"] for f in tm["files"]])
     cols = quality_columns(rewards, success=S.SUCCESS in frame.columns)
     types = {S.EPISODE: pa.int64(), S.SUCCESS: pa.bool_(), Q.SUCCESS_STEP: pa.int64()}
     schema = pa.schema([(c, types.get(c, pa.float64())) for c in [S.EPISODE, *cols]])

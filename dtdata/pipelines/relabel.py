@@ -102,7 +102,7 @@ def run(config: RelabelConfig, progress: Progress | None = None) -> RelabelResul
     store = Store.open(config.store)
     tasks = list(config.tasks) if config.tasks else store.tasks
     summaries, shard_sets = [], []
-    with store.transaction() as txn:
+    with store.transaction("relabel") as txn:
         for task in tasks:
             summary, shards = _relabel_task(store, txn, task, config, progress)
             summaries.append(summary)
@@ -133,6 +133,7 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     if all(tm["rewards"].get(n) == d and S.reward_column(n) in have_cols for n, d in defs.items()):
         return TaskSummary(task, list(defs), up_to_date=True), None
     eps = store.episodes(task, ["episode", "source_file", "demo", "length", "model_sha256"])  # read once
+    txn.reads(task, files=[f["part"] for f in store.files(task)])
     _check_inputs(store, task, eps)
     t0 = time.perf_counter()
     signals = R.signals_needed(list(defs), config.params)
@@ -178,7 +179,7 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names, resumed)
     txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
     # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
-    stale = [c for c in pq.read_schema(store.path / task / S.EPISODES_FILE).names
+    stale = [c for c in pq.read_schema(store.task_dir(task) / S.EPISODES_FILE).names
              if c.startswith(("return.", "percentile.")) or c in ("success", "success_step")]
     txn.drop_episode_columns(task, stale)
     tm_new = txn.manifest["tasks"][task]
@@ -218,7 +219,7 @@ def _check_inputs(store: Store, task: str, eps) -> None:
     specs = store.column_specs(task)
     for entry in store.files(task):
         for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
-            if col not in specs or col not in pq.read_schema(store.path / entry["part"]).names:
+            if col not in specs or col not in pq.read_schema(store.resolve(entry["part"])).names:
                 raise InputError("missing dataset: relabelling replays recorded states", file=entry["name"], field=ds)
     missing = eps.filter(eps["model_sha256"].is_null())
     if missing.height:
@@ -251,7 +252,7 @@ def _shard_inputs(store: Store, task: str, shards: list[Shard],
 
 
 def _read_group(store: Store, sh: Shard, specs: dict[str, S.ColumnSpec]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    part = pq.ParquetFile(store.path / sh.part)
+    part = pq.ParquetFile(store.resolve(sh.part))
     want = [S.STATE, S.ACTION, *(f"obs.{k}" for k in FIDELITY_KEYS), S.REWARD, S.DONE]
     cols = [c for c in want if c in part.schema_arrow.names]
     group = part.read_row_group(sh.row_group, columns=[S.EPISODE, *cols])

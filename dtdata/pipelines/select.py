@@ -92,7 +92,7 @@ def run(config: SelectConfig) -> SelectResult:
     name = config.selection_name
     definition = describe(config)
     results = []
-    with store.transaction() as txn:
+    with store.transaction("select") as txn:
         for task in tasks:
             results.append(_select_task(store, txn, task, name, definition, config))
         txn.commit()
@@ -111,6 +111,8 @@ def _select_task(store: Store, txn: Transaction, task: str, name: str, definitio
     chosen = candidates
     if config.top is not None:
         chosen = Q.TOP_BY[config.by](candidates, S.return_column(config.reward), config.top)
+    # what the choice was made from: the returns ranked by (or every column, for --where)
+    txn.reads(task, columns=["*"] if config.where else [S.return_column(config.reward), Q.SOURCE])
     _write_filter_key(txn, task, episodes, chosen[S.EPISODE], name)
     record = {
         "definition": definition, "episodes": chosen.height, "steps": int(chosen[Q.LENGTH].sum()),
@@ -118,6 +120,8 @@ def _select_task(store: Store, txn: Transaction, task: str, name: str, definitio
         "by": config.by if config.top is not None else None, "where": config.where,
         "sources": list(config.sources) if config.sources is not None else None, "masks": list(config.masks),
         "candidates": candidates.height, "candidate_steps": int(candidates[Q.LENGTH].sum()),
+        "basis": basis(txn.manifest["tasks"][task], config.reward if config.top is not None else None,
+                       config.where is not None),
     }
     txn.manifest["tasks"][task].setdefault("selections", {})[name] = record
     log.info("selection %s of %s: %d of %d episodes", name, task, chosen.height, candidates.height)
@@ -138,6 +142,33 @@ def _episodes_ranked_by(store: Store, txn: Transaction, task: str, config: Selec
     frame = quality_pipeline.compute_task(store, task, rewards)
     quality_pipeline.write_task(txn, task, frame, rewards)
     return frame
+
+
+def basis(tm: dict[str, Any], reward: str | None, where: bool) -> dict[str, Any]:
+    """What a selection was made from: the task's episodes and the quality it ranked or filtered by."""
+    quality = tm.get(quality_pipeline.QUALITY_KEY, {})
+    return {"rows": tm.get("rows"), "quality": quality if where else quality.get(reward) if reward else None}
+
+
+def stale_reason(tm: dict[str, Any], name: str) -> str | None:
+    """Why a named selection no longer matches the task (None: it does, or it predates this record)."""
+    record = tm.get("selections", {}).get(name)
+    if record is None or "basis" not in record:
+        return None
+    now = basis(tm, record.get("reward"), record.get("where") is not None)
+    if now["rows"] != record["basis"]["rows"]:
+        return "the task's episodes changed since it was made (a file was converted)"
+    if now["quality"] != record["basis"]["quality"]:
+        return "the returns it was made from were recomputed since (relabel or quality)"
+    return None
+
+
+def config_of(store: Path, name: str, record: dict[str, Any], task: str) -> SelectConfig:
+    """The select run that made a recorded selection (to make it again)."""
+    return SelectConfig(store, top=record.get("top"), by=record.get("by") or "trajectories",
+                        reward=record.get("reward") or "semi-sparse", name=name, where=record.get("where"),
+                        sources=tuple(record["sources"]) if record.get("sources") else None,
+                        masks=tuple(record.get("masks") or ()), task=task)
 
 
 def _check_name(store: Store, task: str, name: str) -> None:
