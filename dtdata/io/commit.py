@@ -101,6 +101,20 @@ def reserve_episode_ids(root: Path, manifest_next: int, n: int) -> int:
         lock.release()
 
 
+def release_episode_ids(root: Path, first: int, end: int) -> None:
+    """Give back ids reserved by a command that wrote nothing, when no other command reserved ids since."""
+    lock = acquire_store_lock(root)
+    try:
+        path = root / IDS_FILE
+        if path.exists() and int(path.read_text()) == end:
+            if first == 0 and not (root / S.MANIFEST).exists():
+                path.unlink()
+            else:
+                write_json_atomic(path, first)
+    finally:
+        lock.release()
+
+
 # --- reading the manifest --------------------------------------------------------------------------------
 
 def write_json_atomic(path: Path, obj: Any) -> None:

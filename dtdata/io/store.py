@@ -216,6 +216,7 @@ class Transaction:
         self.read: dict[str, RB.Reads] = {}
         self._base_index: dict[str, dict[str, tuple[int, int]]] = {}
         self._new_store = not store.path.exists()
+        self._reserved: list[tuple[int, int]] = []
         store.path.mkdir(parents=True, exist_ok=True)
         self._lock: Any = C.staging_lock(self.staging)  # held while this transaction lives: its folder is in use
         self._lock.acquire()
@@ -254,6 +255,12 @@ class Transaction:
     def pending_part(self, task: str, source: str) -> str:
         """A new steps part's path; it gets its final name (the first free part number) at commit."""
         return S.steps_part_path(task, source, 0).replace("part-00000", f"{PENDING_PART}{uuid.uuid4().hex[:12]}")
+
+    def reserve_episode_ids(self, n: int) -> int:
+        """The first of `n` new store-wide episode ids, held for this transaction (given back if it aborts)."""
+        first = C.reserve_episode_ids(self.store.path, int(self.manifest.get("next_episode", 0)), n)
+        self._reserved.append((first, first + n))
+        return first
 
     def _base_episodes(self, task: str) -> Path:
         return self.staging / f".base-{task}-{S.EPISODES_FILE}"
@@ -397,6 +404,8 @@ class Transaction:
         if not (self.staging / C.COMMITTED).exists():
             shutil.rmtree(self.staging, ignore_errors=True)
         self._close()
+        for first, end in reversed(self._reserved):
+            C.release_episode_ids(self.store.path, first, end)
         if self._new_store:
             C.cleanup_new_store(self.store.path)
 

@@ -25,7 +25,6 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io import robomimic as rm
-from dtdata.io import commit as C
 from dtdata.io.store import Store, Transaction, new_task_manifest, to_arrow, write_table_atomic
 
 log = logging.getLogger(__name__)
@@ -101,8 +100,8 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
         for path in config.files:
             path = Path(path)
             t0 = time.perf_counter()
-            sha = file_sha256(path)
-            same = None if config.force else _unchanged(store, path, sha)
+            sha = file_sha256(path) if path.is_file() else None  # else the reader names what is wrong
+            same = None if config.force or sha is None else _unchanged(store, path, sha)
             if same is not None:
                 log.info("%s is in the store unchanged (sha256 %s): skipped", path.name, sha[:12])
                 summaries.append(FileSummary(path.name, same[0], same[1]["source"], same[1]["episodes"],
@@ -171,7 +170,7 @@ def _convert_file(
     models: dict[str, str] = {}
     batch: list[pa.Table] = []
     batch_rows = steps = 0
-    next_id = C.reserve_episode_ids(txn.store.path, int(txn.manifest.get("next_episode", 0)), len(meta.demo_names))
+    next_id = txn.reserve_episode_ids(len(meta.demo_names))
     membership = _mask_membership(meta)
     try:
         for i, demo in enumerate(reader.iter_demos()):
