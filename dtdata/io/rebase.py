@@ -43,12 +43,12 @@ def merge_manifest(base: dict[str, Any], ours: dict[str, Any], theirs: dict[str,
     return _merge(base, ours, theirs, ())
 
 
-def _merge(b: Any, o: Any, t: Any, path: tuple[str, ...]) -> Any:
+def _merge(b: Any, o: Any, t: Any, path: tuple[str, ...], rules: bool = True) -> Any:
     if o == b:
         return t
     if t == b or o == t:
         return o
-    rule = _RULES.get(_rule_key(path))
+    rule = _RULES.get(_rule_key(path)) if rules else None
     if rule is not None:
         return rule(b, o, t, path)
     if isinstance(o, dict) and isinstance(t, dict) and (b is _MISSING or isinstance(b, dict)):
@@ -71,7 +71,7 @@ def _rule_key(path: tuple[str, ...]) -> tuple[str, ...]:
 def _merge_files(b: Any, o: Any, t: Any, path: tuple[str, ...]) -> list[dict[str, Any]]:
     """The converted files of a task, keyed by name (two commands converting different files both land)."""
     key = {name: {f["name"]: f for f in (v if v is not _MISSING else [])} for name, v in (("b", b), ("o", o), ("t", t))}
-    merged = _merge(key["b"], key["o"], key["t"], path)
+    merged = _merge(key["b"], key["o"], key["t"], path, rules=False)
     return list(merged.values())
 
 
