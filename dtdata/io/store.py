@@ -362,7 +362,8 @@ class Transaction:
         try:
             final = RB.merge_manifest(self.base, self.manifest, theirs)
         except RB.Conflict as exc:
-            raise self._conflict(theirs, str(exc), str(exc).split(".")[1] if str(exc).startswith("tasks.") else None)
+            task = str(exc).split(".")[1] if str(exc).startswith("tasks.") else None
+            raise self._conflict(theirs, str(exc), task) from None
         for task in sorted(self.touched):
             before = self.base.get("tasks", {}).get(task, {}).get("version", 0)
             now = theirs.get("tasks", {}).get(task, {})
