@@ -40,7 +40,8 @@ def _check_failure(rc: int, err: str) -> bool:
     """True if the command succeeded; else it must have failed with exactly one error line about a conflict."""
     if rc == 0:
         return True
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+    noise = ("[robosuite", "WARNING:", "INFO:")  # robosuite's import-time logging
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(noise)]
     assert rc == 1 and len(lines) == 1 and lines[0].startswith("error: "), err
     assert "while this command ran" in lines[0], lines[0]
     return False
@@ -141,3 +142,40 @@ def test_readers_see_committed_snapshots_while_commits_run(tmp_path, files):
     for p, ok in zip((20, 40, 60, 80), done, strict=False):
         if ok:
             _has_selection(s, f"s{p}")
+
+
+RELABEL_PAIRS = {
+    "select": lambda st, f: ["select", str(st), "--top", "50%", "--reward", "recorded", "--name", "best"],
+    "quality": lambda st, f: ["quality", str(st), "--reward", "recorded"],
+    "convert": lambda st, f: ["convert", str(f["mh"]), "--out", str(st)],
+    "relabel": lambda st, f: ["relabel", str(st), "--reward", "sparse"],
+}
+
+
+@pytest.mark.parametrize("other", list(RELABEL_PAIRS))
+def test_relabel_beside_another_writer(tmp_path, generated, other):
+    base = tmp_path / "base"
+    from dtdata.pipelines import convert
+
+    convert.run(convert.ConvertConfig((generated["ph"],), base))
+    for r in range(2):
+        store = tmp_path / f"store{r}"
+        shutil.copytree(base, store, symlinks=True)
+        a = ["relabel", str(store), "--reward", "dense"]
+        b = RELABEL_PAIRS[other](store, generated)
+        (rc1, e1), (rc2, e2) = _pair(a, b)
+        ok1, ok2 = _check_failure(rc1, e1), _check_failure(rc2, e2)
+        assert ok1 or ok2, (e1, e2)  # the first to commit always lands
+        s = _consistent(store)
+        schema = s.steps_schema("lift").names
+        if ok1 and (other != "convert" or not ok2):
+            assert "reward.dense" in schema and "dense" in s.task("lift")["rewards"]
+        if other == "convert" and ok2:
+            assert "mh" in {f["source"] for f in s.files("lift")}
+            assert not s.task("lift")["rewards"] or ok1 and "dense" in s.task("lift")["rewards"]
+            if s.task("lift")["rewards"]:  # relabel came last: every part has its rewards
+                assert s.read_steps("lift", ["reward.dense"])["reward.dense"].null_count == 0
+        if other == "select" and ok2:
+            _has_selection(s, "best")
+        if other == "relabel" and ok2:
+            assert "reward.sparse" in schema

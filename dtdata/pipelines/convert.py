@@ -154,6 +154,8 @@ def _convert_file(
     tasks = txn.manifest["tasks"]
     tm = tasks.setdefault(task, new_task_manifest(meta.env_args["env_name"]))
     tm["sources"].setdefault(source, {"env_args": meta.env_args})
+    # relabelled rewards and quality are dropped below: a relabel committed meanwhile must not slip past that
+    txn.reads(task, rows=False, files=[f["part"] for f in tm["files"]])
     old = next((f for f in tm["files"] if f["name"] == path.name), None)
     if old is not None:
         tm["files"].remove(old)
