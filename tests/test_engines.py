@@ -112,11 +112,13 @@ def two_files(generated, tmp_path_factory):
 
 
 def _contents(path: Path) -> dict:
-    """Everything relabel writes, minus the time it ran at."""
+    """Everything relabel writes, minus the time it ran at and which commit wrote it."""
     store = Store.open(path)
     manifest = json.loads(json.dumps(store.manifest))
     for tm in manifest["tasks"].values():
         tm.get("replay", {}).pop("at", None)
+        tm.pop("dir", None)
+        tm.pop("history", None)
     steps = {e["part"]: pq.read_table(path / e["part"]) for e in store.files("lift")}
     return {"manifest": manifest, "episodes": store.episodes("lift").to_dicts(), "steps": steps}
 
