@@ -112,7 +112,7 @@ def convert(
     with _progress(not as_json) as progress:
         result = _call(lambda: pipeline.run(pipeline.ConvertConfig(tuple(files), out_store, source, force=force), progress))
     rows = [
-        {**f.__dict__, "steps_per_s": f.steps / f.seconds if f.seconds else 0.0,
+        {**f.__dict__, "steps_per_s": f.steps / f.seconds if f.seconds and not f.skipped else 0.0,
          "mb_per_s": f.bytes_read / 1e6 / f.seconds if f.seconds else 0.0}
         for f in result.files
     ]
