@@ -131,9 +131,10 @@ def test_readers_see_committed_snapshots_while_commits_run(tmp_path, files):
     reads = 0
     while reads < 5 or any(w.poll() is None for w in writers):
         ds = open_store(base)
-        eps = ds.episodes("lift")
-        steps = ds.select(task="lift").steps([S.ACTION])
-        assert len(steps[S.ACTION]) == eps["length"].sum()  # one snapshot: the table and the parts agree
+        assert ds.episodes("lift").height >= 6
+        sel = ds.select(task="lift")  # the Dataset follows new commits; a Selection keeps its snapshot
+        steps = sel.steps([S.ACTION])  # raises if the parts read disagree with the episodes table
+        assert len(steps[S.ACTION]) == sel.num_steps
         _consistent(base)
         reads += 1
     done = [_check_failure(w.returncode, w.communicate()[1]) for w in writers]

@@ -9,6 +9,7 @@ to something the transaction read, are a `Conflict` naming it.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,9 +20,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dtdata import schemas as S
+from dtdata.errors import StoreError
 
 _MISSING: Any = object()
-FILTER_KEYS = "filter_keys"  # a set per episode: selections add and remove their own names
+FILTER_KEYS = "filter_keys"
+PENDING_PART = "pending-"  # a steps part staged before its final name is known (chosen at commit)  # a set per episode: selections add and remove their own names
 
 
 class Conflict(Exception):
@@ -35,6 +38,56 @@ class Reads:
     rows: bool = False  # the task's set of episodes
     columns: set[str] = field(default_factory=set)  # episodes columns ("*": all of them)
     files: set[str] = field(default_factory=set)  # paths inside the task folder (steps parts)
+
+
+def rebase_transaction(txn: Any, theirs: dict[str, Any]) -> dict[str, Any]:
+    """The manifest a transaction commits on top of `theirs`, its staged task folders re-based to match;
+    raises StoreError naming what changed when they cannot be."""
+    from dtdata.io import commit as C
+
+    try:
+        final = merge_manifest(txn.base, txn.manifest, theirs)
+    except Conflict as exc:
+        task = str(exc).split(".")[1] if str(exc).startswith("tasks.") else None
+        raise _conflict(txn, theirs, str(exc), task) from None
+    for task in sorted(txn.touched):
+        was = txn.base.get("tasks", {}).get(task, {})
+        now = theirs.get("tasks", {}).get(task, {})
+        if task in theirs.get("tasks", {}) and (now.get("version", 0), now.get("dir")) != (
+                was.get("version", 0), was.get("dir")):
+            base_eps = txn._base_episodes(task)
+            try:
+                rebase_task(txn.staging / task, C.task_dir(txn.store.path, theirs, task), txn._base_index[task],
+                            base_eps if base_eps.exists() else None, txn.read.get(task, Reads()))
+            except Conflict as exc:
+                raise _conflict(txn, theirs, f"{task}/{exc}", task) from None
+        _name_pending_parts(txn.staging, task, final["tasks"][task])
+        version = max(was.get("version", 0), now.get("version", 0)) + 1
+        C.record_commit(final["tasks"][task], version, txn.command, f"{task}-{txn.id}")
+    return final
+
+
+def _conflict(txn: Any, theirs: dict[str, Any], what: str, task: str | None) -> StoreError:
+    from dtdata.io import commit as C
+
+    since = txn.base.get("tasks", {}).get(task, {}).get("version", 0) if task else 0
+    who = C.changed_by(theirs, task, since) if task else "another command"
+    return StoreError(f"{what} was changed by {who} while this command ran; nothing was written "
+                      "(run the command again)", file=txn.store.path)
+
+
+def _name_pending_parts(staging: Path, task: str, tm: dict[str, Any]) -> None:
+    """New steps parts take the first free part numbers among the parts committed now."""
+    for entry in tm["files"]:
+        if PENDING_PART not in Path(entry["part"]).name:
+            continue
+        used = {f["part"] for f in tm["files"]}
+        i = 0
+        while S.steps_part_path(task, entry["source"], i) in used:
+            i += 1
+        final = S.steps_part_path(task, entry["source"], i)
+        os.rename(staging / entry["part"], staging / final)
+        entry["part"] = final
 
 
 # --- the manifest ----------------------------------------------------------------------------------------

@@ -32,8 +32,7 @@ from dtdata.io.commit import write_json_atomic
 
 log = logging.getLogger(__name__)
 
-#: a steps part staged before its final name is known (chosen at commit, among the parts committed then)
-PENDING_PART = "pending-"
+PENDING_PART = RB.PENDING_PART
 
 
 def new_manifest() -> dict[str, Any]:
@@ -344,7 +343,7 @@ class Transaction:
         try:
             C.recover_locked(root)
             theirs = C.read_manifest(root) or self.base
-            final = self._rebase(theirs)
+            final = RB.rebase_transaction(self, theirs)
             self.staging.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.staging / S.MANIFEST, final)
             marker = {"tasks": {t: final["tasks"][t]["dir"] for t in sorted(self.touched)}}
@@ -357,47 +356,6 @@ class Transaction:
         self.store.manifest = final
         self._close()
         return self.store
-
-    def _rebase(self, theirs: dict[str, Any]) -> dict[str, Any]:
-        try:
-            final = RB.merge_manifest(self.base, self.manifest, theirs)
-        except RB.Conflict as exc:
-            task = str(exc).split(".")[1] if str(exc).startswith("tasks.") else None
-            raise self._conflict(theirs, str(exc), task) from None
-        for task in sorted(self.touched):
-            before = self.base.get("tasks", {}).get(task, {}).get("version", 0)
-            now = theirs.get("tasks", {}).get(task, {})
-            if task in theirs.get("tasks", {}) and (now.get("version", 0), now.get("dir")) != (
-                    before, self.base.get("tasks", {}).get(task, {}).get("dir")):
-                base_eps = self._base_episodes(task)
-                try:
-                    RB.rebase_task(self.staging / task, C.task_dir(self.store.path, theirs, task),
-                                   self._base_index[task], base_eps if base_eps.exists() else None,
-                                   self.read.get(task, RB.Reads()))
-                except RB.Conflict as exc:
-                    raise self._conflict(theirs, f"{task}/{exc}", task) from None
-            self._name_pending_parts(task, final["tasks"][task])
-            version = max(before, now.get("version", 0)) + 1
-            C.record_commit(final["tasks"][task], version, self.command, f"{task}-{self.id}")
-        return final
-
-    def _conflict(self, theirs: dict[str, Any], what: str, task: str | None) -> StoreError:
-        since = self.base.get("tasks", {}).get(task, {}).get("version", 0) if task else 0
-        who = C.changed_by(theirs, task, since) if task else "another command"
-        return StoreError(f"{what} was changed by {who} while this command ran; nothing was written "
-                          "(run the command again)", file=self.store.path)
-
-    def _name_pending_parts(self, task: str, tm: dict[str, Any]) -> None:
-        for entry in tm["files"]:
-            if PENDING_PART not in Path(entry["part"]).name:
-                continue
-            used = {f["part"] for f in tm["files"]}
-            i = 0
-            while S.steps_part_path(task, entry["source"], i) in used:
-                i += 1
-            final = S.steps_part_path(task, entry["source"], i)
-            os.rename(self.staging / entry["part"], self.staging / final)
-            entry["part"] = final
 
     def abort(self) -> None:
         if self._lock is None:
