@@ -120,7 +120,9 @@ def test_select_beside_another_writer(tmp_path, files, other):
             if ok1:
                 from dtdata.pipelines import select
 
-                assert select.stale_reason(s.task("lift"), "best") is not None  # made before the convert
+                # made before the convert: stale; made after it (select started once it had committed): not
+                last = s.task("lift")["history"][-1]["command"]
+                assert (select.stale_reason(s.task("lift"), "best") is not None) == (last == "convert")
 
 
 def test_readers_see_committed_snapshots_while_commits_run(tmp_path, files):
