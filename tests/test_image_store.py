@@ -120,7 +120,7 @@ def test_relabel_rewrites_only_the_steps_part(image_store, generated, tmp_path):
     from dtdata.pipelines.relabel import run as relabel
 
     store = tmp_path / "images"
-    shutil.copytree(image_store, store, copy_function=shutil.copy2)
+    shutil.copytree(image_store, store, symlinks=True, copy_function=shutil.copy2)
     plain = convert(ConvertConfig((generated["ph"],), tmp_path / "plain")).store
     frames_before, steps_before = _stat(store / FRAMES), _stat(store / STEPS)
     for s in (store, plain):
