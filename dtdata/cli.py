@@ -127,18 +127,36 @@ def convert(
 @app.command()
 def export(
     store: Annotated[Path, typer.Argument(help="Store folder.")],
-    format: Annotated[str, typer.Option("--format", help="Output format.")] = "robomimic",
+    format: Annotated[str, typer.Option("--format", help="robomimic (one converted file, bit-exact) or lerobot.")] = "robomimic",
     source: Annotated[str | None, typer.Option(help="ph, mh or mg: the source whose file to write.")] = None,
     file: Annotated[str | None, typer.Option("--file", help="The converted file's name, when a source has several.")] = None,
     task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
-    out_file: Annotated[Path | None, typer.Option("--out", help="Output file (default: ./<original name>).")] = None,
-    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    out_file: Annotated[Path | None, typer.Option("--out", help="Output file (default: ./<original name>); a folder for lerobot.")] = None,
+    force: Annotated[bool, typer.Option(help="Replace an existing output.")] = False,
+    select: Annotated[str | None, typer.Option(help="lerobot: only a selection's (or filter key's) episodes.")] = None,
+    where: Annotated[str | None, typer.Option(help="lerobot: only episodes for which this holds, e.g. 'percentile.dense >= 50'.")] = None,
+    reward: Annotated[str | None, typer.Option(help="lerobot: the relabelled reward of next.reward (default: the recorded one).")] = None,
+    state_keys: Annotated[str | None, typer.Option("--state-keys", help="lerobot: comma-separated low-dim obs keys of observation.state.")] = None,
+    fps: Annotated[int, typer.Option(help="lerobot: frames per second (timestamps).")] = 20,
+    task_text: Annotated[str | None, typer.Option("--task-text", help="lerobot: the task's text (default: the env name).")] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Write a converted file back in the robomimic layout, every dataset and attribute as it was."""
+    """Write a converted file back in the robomimic layout, or chosen episodes as a LeRobot v3.0 dataset."""
     from dtdata.pipelines import export as pipeline
 
-    result = _call(lambda: pipeline.run(pipeline.ExportConfig(store, out_file, source, file, task, format, force)))
+    keys = tuple(k.strip() for k in state_keys.split(",")) if state_keys is not None else None
+    result = _call(lambda: pipeline.run(pipeline.ExportConfig(
+        store, out_file, source, file, task, format, force, select, where, reward, keys, fps, task_text)))
+    if format == "lerobot":
+        summary = {"path": str(result.path), "task": result.task, "episodes": result.episodes,
+                   "frames": result.frames, "reward": result.reward, "state_keys": list(result.state_keys),
+                   "cameras": list(result.cameras)}
+        if as_json:
+            _print_json(summary)
+            return
+        out.print(f"wrote {result.path} (LeRobot v3.0: {result.episodes} episodes, {result.frames} frames, "
+                  f"reward {result.reward}, cameras {', '.join(result.cameras) or 'none'})")
+        return
     if as_json:
         _print_json({"path": str(result.path), "source_file": result.source_file, "episodes": result.episodes,
                      "steps": result.steps})

@@ -1,4 +1,5 @@
-"""`dtdata export --format robomimic`: a converted file written back as it was, every dataset and attribute."""
+"""`dtdata export --format robomimic`: a converted file written back as it was, every dataset and attribute.
+`--format lerobot`: chosen episodes as a LeRobot v3.0 dataset (pipelines/export_lerobot.py)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from dtdata.errors import ConfigError, StoreError
 from dtdata.io import robomimic as rm
 from dtdata.io.store import Store, column_to_numpy, episode_runs
 
-FORMATS = ("robomimic",)
+FORMATS = ("robomimic", "lerobot")
 
 
 @dataclass(frozen=True)
@@ -28,10 +29,31 @@ class ExportConfig:
     task: str | None = None
     format: str = "robomimic"
     force: bool = False
+    # --format lerobot only
+    select: str | None = None
+    where: str | None = None
+    reward: str | None = None  # a relabelled reward's name; None: the recorded rewards
+    state_keys: tuple[str, ...] | None = None  # low-dim obs keys of observation.state; None: robomimic's defaults
+    fps: int = 20
+    task_text: str | None = None  # the episodes' task text; None: the env name
 
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
+        lerobot_only = {"--select": self.select, "--where": self.where, "--reward": self.reward,
+                        "--state-keys": self.state_keys, "--task-text": self.task_text}
+        given = [k for k, v in lerobot_only.items() if v is not None]
+        if self.format != "lerobot" and given:
+            raise ConfigError(f"{given[0]} applies to --format lerobot only")
+        if self.format == "lerobot":
+            if self.out is None:
+                raise ConfigError("--format lerobot needs --out DIR")
+            if self.fps <= 0:
+                raise ConfigError(f"--fps must be positive, got {self.fps}")
+            if self.where is not None and not self.where.strip():
+                raise ConfigError("--where is empty")
+            if self.state_keys is not None and (not self.state_keys or not all(self.state_keys)):
+                raise ConfigError("--state-keys is empty or holds an empty key")
         if self.source is not None and self.source not in S.SOURCES:
             raise ConfigError(f"--source must be one of {', '.join(S.SOURCES)}, got {self.source!r}")
 
@@ -60,7 +82,12 @@ def pick_file(store: Store, task: str | None, source: str | None, name: str | No
     return entries[0]
 
 
-def run(config: ExportConfig) -> ExportResult:
+def run(config: ExportConfig):
+    """An ExportResult (robomimic), or export_lerobot.LeRobotResult (lerobot)."""
+    if config.format == "lerobot":
+        from dtdata.pipelines import export_lerobot
+
+        return export_lerobot.run(config)
     store = Store.open(config.store)
     task, entry = pick_file(store, config.task, config.source, config.file)
     out = Path(config.out) if config.out is not None else Path.cwd() / entry["name"]
