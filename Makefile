@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 ORACLE  := $(VENV)/.oracle
 DEMO    ?= demo-out
 
-.PHONY: install test demo lint bench clean
+.PHONY: install test demo lint bench clean check-lerobot
 
 install: $(STAMP)
 
@@ -38,5 +38,23 @@ bench: install
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,bench]'
 	$(BIN)/python -m benchmarks.run
 
+# LeRobot's own loader on exports of a generated store and of an image store, from a venv of its own
+# (LeRobot needs numpy>=2 and rerun-sdk>=0.24). Everything --no-deps from pinned lists over the CPU torch on disk;
+# torchvision's wheel is built against CUDA torch, so its C-op registrations are emptied (the check uses none).
+LRVENV  := .venv-lerobot
+LRSTAMP := $(LRVENV)/.installed
+CHECK   ?= check-lerobot-out
+
+$(LRSTAMP): scripts/lerobot-requirements.txt
+	test -x $(LRVENV)/bin/python || $(PY) -m venv $(LRVENV)
+	$(LRVENV)/bin/python -m pip install --quiet torch==2.13.0
+	$(LRVENV)/bin/python -m pip install --quiet --no-deps torchvision==0.28.0 -r scripts/lerobot-requirements.txt
+	TV=$$($(LRVENV)/bin/python -c "import importlib.util, os; print(os.path.dirname(importlib.util.find_spec('torchvision').origin))") && \
+	  rm -f $$TV/_C.so && for m in _meta_registrations _autograd_registrations; do echo '# emptied by make check-lerobot' > $$TV/$$m.py; done
+	touch $(LRSTAMP)
+
+check-lerobot: install $(LRSTAMP)
+	CHECK=$(CHECK) DT=$(BIN)/dtdata PY=$(BIN)/python LRPY=$(LRVENV)/bin/python bash scripts/check_lerobot.sh
+
 clean:
-	rm -rf $(DEMO) .pytest_cache
+	rm -rf $(DEMO) $(CHECK) .pytest_cache

@@ -200,8 +200,8 @@ class LeRobotWriter:
         values["task_index"] = np.full(n, task_index, dtype=np.int64)
         arrays = []
         for name, feature in self.features.items():
-            arr = values[name]
-            self.stats[name].update(arr)
+            arr = values[name] if feature.dtype == "image" else np.asarray(values[name], np.dtype(feature.dtype))
+            self.stats[name].update(arr)  # of the values as written
             arrays.append(self._to_arrow(arr, feature))
         table = pa.Table.from_arrays(arrays, schema=self.schema)
         if self.writer is None:

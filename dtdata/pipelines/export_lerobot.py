@@ -88,8 +88,8 @@ def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
     else:
         have = ", ".join(tm["rewards"]) or "none; run `dtdata relabel` first"
         raise ConfigError(f"--reward: task {task!r} has no relabelled reward {config.reward!r} (relabelled: {have})")
-    cameras = tuple(c for c, spec in specs.items() if c.startswith("obs.") and c.endswith("_image")
-                    and spec.dtype == "uint8" and len(spec.shape) == 3)
+    cameras = tuple(c for c, spec in specs.items() if c.startswith("obs.") and np.dtype(spec.dtype) == np.uint8
+                    and len(spec.shape) == 3 and spec.shape[-1] in (1, 3))
     features = {STATE: lr.Feature("float32", (sum(_width(specs[f"obs.{k}"]) for k in keys),), _names(specs, keys))}
     if S.STATE in schema.names:
         features[ENV_STATE] = lr.Feature("float32", (_width(specs[S.STATE]),), None)

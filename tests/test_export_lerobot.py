@@ -1,0 +1,258 @@
+"""`dtdata export --format lerobot`: LeRobot v3.0's layout, read back with pyarrow alone and compared with the store.
+
+(LeRobot's own loader needs numpy>=2: `make check-lerobot` runs it in a venv of its own.)
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from dtdata.cli import app
+from dtdata.io import lerobot as lr
+from dtdata.io.store import Store, column_to_numpy
+from dtdata.pipelines.convert import ConvertConfig
+from dtdata.pipelines.convert import run as convert
+from dtdata.pipelines.export import ExportConfig
+from dtdata.pipelines.export import run as export
+from dtdata.pipelines.quality import QualityConfig
+from dtdata.pipelines.quality import run as quality
+from tests.factories import OBS_WIDTHS, add_cameras, make_file
+from tests.quality_helpers import add_rewards, make_store
+from tests.test_bad_input import snapshot
+
+runner = CliRunner()
+KEYS = tuple(OBS_WIDTHS)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """ph: ids 0-1 (4 steps), mh: 2-4 (6 steps), mg: 5-6 (8 steps); relabelled, with quality columns."""
+    path = make_store(tmp_path_factory.mktemp("lerobot-store"), {"ph": [4, 4], "mh": [6, 6, 6], "mg": [8, 8]})
+    add_rewards(path, {0: 1.0, 1: [1.0, 2.0, 3.0, 4.0], 3: 2.0, 5: 0.1}, {0: 2, 2: 6, 3: 3})
+    quality(QualityConfig(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def image_store(tmp_path_factory):
+    """Two 32x32 cameras (heavy columns: they live in the frames part), three episodes."""
+    tmp = tmp_path_factory.mktemp("lerobot-images")
+    src = make_file(tmp / "plain.hdf5", 3, lengths=[4, 5, 3])
+    path = convert(ConvertConfig((add_cameras(src, tmp / "lift_ph.hdf5", size=32),), tmp / "store")).store
+    add_rewards(path, {}, {0: 3})
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lerobot-out") / "ds"
+    export(ExportConfig(store, out, format="lerobot", reward="semi-sparse", fps=10, task_text="lift the cube"))
+    return out
+
+
+def _data(root: Path):
+    return pq.ParquetDataset(sorted(str(p) for p in (root / "data").glob("chunk-*/file-*.parquet"))).read()
+
+
+def _rows(arr) -> np.ndarray:
+    return np.asarray(arr.to_pylist())
+
+
+def test_layout_info_tasks_and_episodes(exported, store):
+    files = sorted(str(p.relative_to(exported)) for p in exported.rglob("*") if p.is_file())
+    assert files == ["data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet",
+                     "meta/info.json", "meta/stats.json", "meta/tasks.parquet"]
+    info = json.loads((exported / lr.INFO_PATH).read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10 and info["robot_type"] == "Panda"
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (7, 42, 1)
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] is None and info["splits"] == {"train": "0:7"}
+    feats = info["features"]
+    assert not [k for k in feats if "/" in k]
+    assert feats["observation.state"]["shape"] == [sum(OBS_WIDTHS.values())]
+    assert feats["observation.state"]["names"][:2] == ["object_0", "object_1"]
+    assert feats["observation.environment_state"]["shape"] == [32] and feats["action"]["shape"] == [7]
+    assert {k: feats[k]["dtype"] for k in ("next.reward", "next.done", "next.success", "index")} == \
+        {"next.reward": "float32", "next.done": "bool", "next.success": "bool", "index": "int64"}
+    tasks = pq.read_table(exported / lr.TASKS_PATH)
+    assert tasks.to_pydict() == {"task_index": [0], "task": ["lift the cube"]}
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    eps = pq.read_table(exported / lr.EPISODES_PATH).to_pydict()
+    assert eps["episode_index"] == list(range(7)) and eps["tasks"] == [["lift the cube"]] * 7
+    assert eps["length"] == [4, 4, 6, 6, 6, 8, 8]
+    assert eps["dataset_from_index"] == [0, 4, 8, 14, 20, 26, 34]
+    assert eps["dataset_to_index"] == [4, 8, 14, 20, 26, 34, 42]
+    assert eps["data/chunk_index"] == [0] * 7 and eps["data/file_index"] == [0] * 7
+    want = Store.open(store).episodes("lift").sort("episode")
+    assert eps["dtdata_episode"] == want["episode"].to_list()
+    for col in ("source", "demo", "success", "return.semi_sparse", "percentile.semi_sparse", "percentile.dense"):
+        assert eps[col] == want[col].to_list(), col
+
+
+def test_frames_match_the_store(exported, store):
+    data = _data(exported)
+    assert data.num_rows == 42
+    steps = Store.open(store).read_steps("lift", [*(f"obs.{k}" for k in KEYS), "action", "state",
+                                                  "reward.semi_sparse", "success"])
+    steps = steps.sort_by([("episode", "ascending"), ("step", "ascending")])
+    state = np.concatenate([column_to_numpy(steps[f"obs.{k}"]).reshape(42, -1) for k in KEYS], axis=1)
+    np.testing.assert_array_equal(_rows(data["observation.state"]), state.astype(np.float32))
+    np.testing.assert_array_equal(_rows(data["observation.environment_state"]),
+                                  column_to_numpy(steps["state"]).astype(np.float32))
+    np.testing.assert_array_equal(_rows(data["action"]), column_to_numpy(steps["action"]).astype(np.float32))
+    np.testing.assert_array_equal(_rows(data["next.reward"]),
+                                  column_to_numpy(steps["reward.semi_sparse"]).astype(np.float32))
+    assert data["next.success"].to_pylist() == steps["success"].to_pylist()
+    assert data["index"].to_pylist() == list(range(42))
+    ep_ids = steps["episode"].to_numpy()
+    order = {e: i for i, e in enumerate(dict.fromkeys(ep_ids.tolist()))}
+    assert data["episode_index"].to_pylist() == [order[e] for e in ep_ids]
+    assert data["frame_index"].to_pylist() == steps["step"].to_pylist()
+    np.testing.assert_allclose(_rows(data["timestamp"]), np.asarray(steps["step"]) / 10, rtol=1e-6)
+    last = np.r_[ep_ids[1:] != ep_ids[:-1], True]
+    assert data["next.done"].to_pylist() == last.tolist()
+    assert set(data["task_index"].to_pylist()) == {0}
+
+
+def test_stats_are_those_of_the_frames(exported):
+    stats = json.loads((exported / lr.STATS_PATH).read_text())
+    data = _data(exported)
+    for name in ("observation.state", "action", "next.reward", "index"):
+        rows = _rows(data[name]).reshape(42, -1).astype(np.float64)
+        s = stats[name]
+        assert s["count"] == [42]
+        np.testing.assert_allclose(s["mean"], rows.mean(0), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(s["std"], rows.std(0), rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(s["min"], rows.min(0))
+        np.testing.assert_array_equal(s["max"], rows.max(0))
+        for q in lr.QUANTILES:  # 42 frames: all in the reservoir, the quantiles exact
+            np.testing.assert_allclose(s[lr.quantile_key(q)], np.quantile(rows, q, axis=0), rtol=1e-12)
+    assert set(stats["next.reward"]) == {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+
+
+def test_reservoir_quantiles_stay_close_beyond_its_size():
+    rng = np.random.default_rng(3)
+    rows = rng.normal(size=(4 * lr.RESERVOIR_ROWS, 2)) * [1.0, 10.0]
+    stats = lr.LowDimStats(2)
+    for chunk in np.array_split(rows, 37):
+        stats.update(chunk)
+    out = stats.result()
+    assert out["count"] == [len(rows)] and len(stats.reservoir) == lr.RESERVOIR_ROWS
+    np.testing.assert_allclose(out["mean"], rows.mean(0), atol=1e-12)
+    np.testing.assert_allclose(out["std"], rows.std(0), rtol=1e-9)
+    for q in lr.QUANTILES:
+        exact = np.quantile(rows, q, axis=0)
+        assert np.all(np.abs(np.array(out[lr.quantile_key(q)]) - exact) < [0.03, 0.3]), q
+    late = lr.LowDimStats(1)  # a reservoir that kept only the first rows would miss the late ones
+    late.update(np.zeros((lr.RESERVOIR_ROWS, 1)))
+    late.update(np.ones((3 * lr.RESERVOIR_ROWS, 1)))
+    assert late.result()["q50"] == [1.0]
+
+
+def test_where_and_select_choose_episodes(store, tmp_path):
+    out = tmp_path / "ph"
+    export(ExportConfig(store, out, format="lerobot", where="source == 'mh' and percentile.dense >= 50"))
+    eps = pq.read_table(out / lr.EPISODES_PATH).to_pydict()
+    want = Store.open(store).episodes("lift")
+    want = want.filter((want["source"] == "mh") & (want["percentile.dense"] >= 50)).sort("episode")
+    assert 0 < len(eps["episode_index"]) < 3 and eps["dtdata_episode"] == want["episode"].to_list()
+    assert _data(out).num_rows == sum(eps["length"])
+    assert json.loads((out / lr.INFO_PATH).read_text())["features"]["next.reward"]["dtype"] == "float32"
+    out2 = tmp_path / "train"
+    export(ExportConfig(store, out2, format="lerobot", select="valid", state_keys=("robot0_eef_pos",)))
+    eps2 = pq.read_table(out2 / lr.EPISODES_PATH).to_pydict()
+    assert eps2["demo"] == ["demo_1", "demo_2", "demo_1"]  # the last demo of each file is in "valid"
+    info = json.loads((out2 / lr.INFO_PATH).read_text())
+    assert info["features"]["observation.state"]["names"] == ["robot0_eef_pos_0", "robot0_eef_pos_1", "robot0_eef_pos_2"]
+    recorded = Store.open(store).read_steps("lift", ["reward"], episodes=eps2["dtdata_episode"])
+    recorded = recorded.sort_by([("episode", "ascending"), ("step", "ascending")])
+    np.testing.assert_array_equal(_rows(_data(out2)["next.reward"]), column_to_numpy(recorded["reward"]))
+
+
+def test_images_are_the_stored_frames_upright(image_store, tmp_path):
+    out = tmp_path / "img"
+    export(ExportConfig(image_store, out, format="lerobot"))
+    info = json.loads((out / lr.INFO_PATH).read_text())
+    cams = ["observation.images.agentview", "observation.images.robot0_eye_in_hand"]
+    for cam in cams:
+        assert info["features"][cam] == {"dtype": "image", "shape": [32, 32, 3], "names": ["height", "width", "channels"]}
+    data = _data(out)
+    steps = Store.open(image_store).read_steps("lift", ["obs.agentview_image", "obs.robot0_eye_in_hand_image"])
+    steps = steps.sort_by([("episode", "ascending"), ("step", "ascending")])
+    stats = json.loads((out / lr.STATS_PATH).read_text())
+    for cam, col in zip(cams, ["obs.agentview_image", "obs.robot0_eye_in_hand_image"], strict=True):
+        want = column_to_numpy(steps[col], (32, 32, 3))
+        got = np.stack([np.asarray(Image.open(io.BytesIO(v["bytes"]))) for v in data[cam].to_pylist()])
+        np.testing.assert_array_equal(got, want)  # row 0 the top row, as stored: upright
+        s = stats[cam]
+        assert np.asarray(s["mean"]).shape == (3, 1, 1) and s["count"] == [12]
+        scaled = want.astype(np.float64) / 255
+        np.testing.assert_allclose(np.asarray(s["mean"]).ravel(), scaled.mean((0, 1, 2)), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(s["std"]).ravel(), scaled.std((0, 1, 2)), rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(s["q50"]).ravel(),
+                                   np.quantile(want, 0.5, axis=(0, 1, 2), method="inverted_cdf") / 255)
+        np.testing.assert_array_equal(np.asarray(s["max"]).ravel(), want.max((0, 1, 2)) / 255)
+
+
+def test_data_files_roll_over_and_episodes_point_at_theirs(tmp_path):
+    feats = {"action": lr.Feature("float32", (2,))}
+    writer = lr.LeRobotWriter(tmp_path, feats, fps=20, robot_type=None, tasks=["t"], data_file_size_in_mb=0)
+    for n in (3, 2, 4):
+        writer.add_episode({"action": np.full((n, 2), n, np.float32)}, 0, {})
+    writer.close()
+    eps = pq.read_table(tmp_path / lr.EPISODES_PATH).to_pydict()
+    assert eps["data/file_index"] == [0, 1, 2]
+    for i, n in enumerate(eps["length"]):
+        t = pq.read_table(tmp_path / lr.DATA_PATH.format(chunk_index=0, file_index=eps["data/file_index"][i]))
+        assert t["episode_index"].to_pylist() == [i] * n and t["index"].to_pylist() == \
+            list(range(eps["dataset_from_index"][i], eps["dataset_to_index"][i]))
+
+
+def test_force_replaces_a_previous_export(store, tmp_path):
+    out = tmp_path / "ds"
+    export(ExportConfig(store, out, format="lerobot", where="source == 'ph'"))
+    result = runner.invoke(app, ["export", str(store), "--format", "lerobot", "--out", str(out)])
+    assert result.exit_code == 2 and "--force" in result.stderr
+    assert json.loads((out / lr.INFO_PATH).read_text())["total_episodes"] == 2
+    result = runner.invoke(app, ["export", str(store), "--format", "lerobot", "--out", str(out), "--force", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["episodes"] == 7
+    assert json.loads((out / lr.INFO_PATH).read_text())["total_episodes"] == 7
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
+@pytest.mark.parametrize(("args", "code", "words"), [
+    (["--reward", "nope"], 2, "no relabelled reward 'nope'"),
+    (["--state-keys", "object,zzz"], 2, "obs key 'zzz'"),
+    (["--state-keys", ","], 2, "--state-keys"),
+    (["--where", "percentile.dense >"], 2, "--where"),
+    (["--where", "source == 'xx'"], 2, "no episode"),
+    (["--select", "nope"], 2, "no selection or filter key 'nope'"),
+    (["--fps", "0"], 2, "--fps"),
+    (["--task", "can"], 1, "no task 'can'"),
+])
+def test_bad_options_fail_cleanly(store, tmp_path, args, code, words):
+    before = snapshot(store)
+    out = tmp_path / "out" / "ds"
+    result = runner.invoke(app, ["export", str(store), "--format", "lerobot", "--out", str(out), *args])
+    assert result.exit_code == code, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and words in lines[0], lines
+    assert not out.parent.exists() or not any(out.parent.iterdir())  # no output, no staging folder
+    assert snapshot(store) == before
+
+
+def test_lerobot_options_need_the_lerobot_format(store, tmp_path):
+    result = runner.invoke(app, ["export", str(store), "--reward", "dense", "--out", str(tmp_path / "x.hdf5")])
+    assert result.exit_code == 2 and "--reward applies to --format lerobot only" in result.stderr
+    result = runner.invoke(app, ["export", str(store), "--format", "lerobot"])
+    assert result.exit_code == 2 and "--out" in result.stderr
+    assert not (tmp_path / "x.hdf5").exists()
