@@ -256,3 +256,26 @@ def test_lerobot_options_need_the_lerobot_format(store, tmp_path):
     result = runner.invoke(app, ["export", str(store), "--format", "lerobot"])
     assert result.exit_code == 2 and "--out" in result.stderr
     assert not (tmp_path / "x.hdf5").exists()
+
+
+def test_a_failure_while_writing_leaves_no_output_and_keeps_the_old_one(image_store, tmp_path):
+    """A frames part that lost rows is found only while the episodes are written: one error line, exit 1, the
+    staging folder gone, and a previous export in place as it was."""
+    import shutil
+
+    broken = tmp_path / "store"
+    shutil.copytree(image_store, broken)
+    entry = Store.open(broken).files("lift")[0]
+    frames = broken / entry["frames"]["part"]
+    table = pq.read_table(frames)
+    pq.write_table(table.slice(0, table.num_rows - 3), frames)
+    out = tmp_path / "out" / "ds"
+    result = runner.invoke(app, ["export", str(broken), "--format", "lerobot", "--out", str(out)])
+    assert result.exit_code == 1 and result.stderr.startswith("error:") and len(result.stderr.splitlines()) == 1
+    assert "frames part" in result.stderr
+    assert not out.exists() and not any(out.parent.iterdir())
+    export(ExportConfig(image_store, out, format="lerobot"))
+    before = snapshot(out)
+    result = runner.invoke(app, ["export", str(broken), "--format", "lerobot", "--out", str(out), "--force"])
+    assert result.exit_code == 1
+    assert snapshot(out) == before and [p.name for p in out.parent.iterdir()] == ["ds"]

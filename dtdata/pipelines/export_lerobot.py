@@ -145,15 +145,16 @@ def _write(store: Store, task: str, plan: dict[str, Any], root: Path, config: An
     chosen = plan["episodes"]
     rows = {r[S.EPISODE]: r for r in chosen.iter_rows(named=True)}
     extra_cols = [c for c in chosen.columns if c in EPISODE_COLUMNS or c.startswith(("return.", "percentile."))]
+    specs = store.column_specs(task)
     for entry in store.files(task):
-        ids = [i for i in chosen.filter(chosen["source_file"] == entry["name"])[S.EPISODE].to_list()]
+        ids = chosen.filter(chosen["source_file"] == entry["name"])[S.EPISODE].to_list()
         if not ids:
             continue
         for table in store.iter_file_steps(entry, columns, episodes=ids):
             for lo, hi in episode_runs(table[S.EPISODE].to_numpy()):
                 part = table.slice(lo, hi - lo)
                 row = rows[int(part[S.EPISODE][0].as_py())]
-                writer.add_episode(_frame_columns(part, plan, store.column_specs(task)), 0,
+                writer.add_episode(_frame_columns(part, plan, specs), 0,
                                    {"dtdata_episode": row[S.EPISODE], **{c: row[c] for c in extra_cols}})
     writer.close()
     return writer.frames
