@@ -82,6 +82,11 @@ def test_layout_info_tasks_and_episodes(exported, store):
     assert feats["observation.environment_state"]["shape"] == [32] and feats["action"]["shape"] == [7]
     assert {k: feats[k]["dtype"] for k in ("next.reward", "next.done", "next.success", "index")} == \
         {"next.reward": "float32", "next.done": "bool", "next.success": "bool", "index": "int64"}
+    schema = pq.read_schema(exported / "data/chunk-000/file-000.parquet")
+    assert schema.names == list(feats)
+    hf = json.loads(schema.metadata[b"huggingface"])["info"]["features"]
+    assert hf["action"] == {"feature": {"dtype": "float32", "_type": "Value"}, "length": 7, "_type": "List"}
+    assert hf["index"] == {"dtype": "int64", "_type": "Value"} and list(hf) == list(feats)
     tasks = pq.read_table(exported / lr.TASKS_PATH)
     assert tasks.to_pydict() == {"task_index": [0], "task": ["lift the cube"]}
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
@@ -182,7 +187,9 @@ def test_images_are_the_stored_frames_upright(image_store, tmp_path):
     export(ExportConfig(image_store, out, format="lerobot"))
     info = json.loads((out / lr.INFO_PATH).read_text())
     cams = ["observation.images.agentview", "observation.images.robot0_eye_in_hand"]
+    hf = json.loads(pq.read_schema(out / "data/chunk-000/file-000.parquet").metadata[b"huggingface"])
     for cam in cams:
+        assert hf["info"]["features"][cam] == {"_type": "Image"}
         assert info["features"][cam] == {"dtype": "image", "shape": [32, 32, 3], "names": ["height", "width", "channels"]}
     data = _data(out)
     steps = Store.open(image_store).read_steps("lift", ["obs.agentview_image", "obs.robot0_eye_in_hand_image"])

@@ -54,10 +54,18 @@ class Feature:
 
     @property
     def arrow_type(self) -> pa.DataType:
+        """As Hugging Face `datasets` stores the feature (LeRobot reads the data files through it)."""
         if self.dtype == "image":
             return IMAGE_TYPE
         value = pa.from_numpy_dtype(np.dtype(self.dtype))
-        return value if self.shape == (1,) else pa.list_(value, self.shape[0])
+        return value if self.shape == (1,) else pa.list_(pa.field("element", value), self.shape[0])
+
+    def hf_dict(self) -> dict[str, Any]:
+        """The feature in `datasets.Features.to_dict()` form (the data files' `huggingface` schema metadata)."""
+        if self.dtype == "image":
+            return {"_type": "Image"}
+        value = {"dtype": self.dtype, "_type": "Value"}
+        return value if self.shape == (1,) else {"feature": value, "length": self.shape[0], "_type": "List"}
 
 
 def index_features() -> dict[str, Feature]:
@@ -176,7 +184,9 @@ class LeRobotWriter:
         self.features = {**features, **index_features()}
         self.fps, self.robot_type, self.tasks = fps, robot_type, list(tasks)
         self.max_bytes = data_file_size_in_mb * 2**20
-        self.schema = pa.schema([(k, f.arrow_type) for k, f in self.features.items()])
+        hf = {"info": {"features": {k: f.hf_dict() for k, f in self.features.items()}}}
+        self.schema = pa.schema([(k, f.arrow_type) for k, f in self.features.items()],
+                                metadata={"huggingface": json.dumps(hf)})
         self.stats: dict[str, LowDimStats | ImageStats] = {
             k: ImageStats(f.shape[-1]) if f.dtype == "image" else LowDimStats(int(np.prod(f.shape)))
             for k, f in self.features.items()
@@ -225,7 +235,7 @@ class LeRobotWriter:
         arr = np.ascontiguousarray(arr, dtype=np.dtype(feature.dtype))
         if feature.shape == (1,):
             return pa.array(arr.reshape(-1))
-        return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), feature.shape[0])
+        return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), type=feature.arrow_type)
 
     def _next_file(self) -> None:
         self.writer.close()
