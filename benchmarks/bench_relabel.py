@@ -1,10 +1,14 @@
-"""Relabel throughput against a robomimic-style reference, on the same generated file, in the same run.
+"""Relabel throughput against robomimic's own dataset_states_to_obs.py and a robomimic-style reference, on the
+same generated file, in the same run.
+
+robomimic's script (--shaped --done_mode 2, the run robomimic users make to get rewards) is run as its users run
+it, through tests.robomimic_oracle, on a copy of the raw HDF5 file.
 
 The reference does what robomimic's dataset_states_to_obs.py does per demo: a full env.reset(), a reset_to
 with the model XML (reset_from_xml_string + sim.reset) and the first state, then per state set-state +
 forward, full observation extraction, reward and success. dtdata is `dtdata relabel` as a user runs it (store
 reads, model loads, replay, Parquet writes, manifest commit), 1 and 2 workers. Every timed run is a fresh
-process, timed from start to exit: imports and env construction count for both sides alike. The three are
+process, timed from start to exit: imports and env construction count for both sides alike. The four are
 timed in alternating rounds (benchmarks/timing.py) and reported by median and minimum.
 """
 
@@ -69,6 +73,19 @@ def _timed(cmd: list[str]) -> tuple[float, str]:
     return time.perf_counter() - t0, done.stdout
 
 
+def robomimic_script(hdf5: Path, workdir: Path) -> float:
+    """robomimic's own dataset_states_to_obs.py --shaped --done_mode 2 on a copy of the raw file, as its users
+    run it to get rewards (through tests.robomimic_oracle, a fresh process): wall seconds."""
+    src = workdir / "robomimic-script" / hdf5.name
+    src.parent.mkdir(parents=True, exist_ok=True)
+    if not src.exists():
+        shutil.copyfile(hdf5, src)
+    (src.parent / "out.hdf5").unlink(missing_ok=True)
+    seconds, _ = _timed([sys.executable, "-m", "tests.robomimic_oracle", "dataset_states_to_obs", "--dataset",
+                         str(src), "--output_name", "out.hdf5", "--done_mode", "2", "--shaped"])
+    return seconds
+
+
 def dtdata_relabel(store_path: Path, workdir: Path, workers: int) -> dict[str, Any]:
     """`dtdata relabel --workers N` on a fresh copy of the store, as a user runs it."""
     dst = workdir / f"store-w{workers}"
@@ -97,8 +114,8 @@ def profile_relabel(store_path: Path, workdir: Path) -> str:
 
 
 def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
-    """Generate an MG file, convert it, then time the reference and dtdata (1 and 2 workers) on it, `repeats`
-    rounds alternating the three; each side's min and median."""
+    """Generate an MG file, convert it, then time the reference and robomimic's script and dtdata (1 and 2
+    workers) on it, `repeats` rounds alternating the four; each side's min and median."""
     from benchmarks.timing import alternate, ratio
     from dtdata.pipelines.convert import ConvertConfig
     from dtdata.pipelines.convert import run as convert
@@ -123,13 +140,16 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3)
         counts["dtdata"] = done
         return done["seconds"]
 
-    t = alternate({"reference": reference, "dtdata_1": lambda: dtdata(1), "dtdata_2": lambda: dtdata(2)}, repeats)
+    sides = {"reference": reference, "robomimic": lambda: robomimic_script(files["mg"], workdir),
+             "dtdata_1": lambda: dtdata(1), "dtdata_2": lambda: dtdata(2)}
+    t = alternate(sides, repeats)
     states = counts["dtdata"]["states"]
     assert counts["reference"]["states"] == states
     for side in t.values():
         side["states_per_s"] = states / side["median"]
         side["states_per_s_best"] = states / side["min"]
     speedup, scaling = ratio(t["reference"], t["dtdata_1"]), ratio(t["dtdata_1"], t["dtdata_2"])
+    own = ratio(t["robomimic"], t["dtdata_1"])
     return {
         "file": files["mg"].name,
         "episodes": counts["dtdata"]["episodes"],
@@ -138,6 +158,8 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3)
         **t,
         "speedup_vs_reference": speedup["median"],
         "speedup_vs_reference_of_best": speedup["min"],
+        "speedup_vs_robomimic": own["median"],
+        "speedup_vs_robomimic_of_best": own["min"],
         "scaling_2_vs_1": scaling["median"],
         "scaling_2_vs_1_of_best": scaling["min"],
         "profile": profile_relabel(store, workdir),

@@ -29,21 +29,28 @@ def _table(rows: dict[str, Any]) -> str:
 
 def _relabel_section(r: dict[str, Any]) -> str:
     ref, one, two = r["reference"], r["dtdata_1"], r["dtdata_2"]
+    own = r.get("robomimic")
     return "\n".join([
         "## Relabel (replay of recorded states)",
         "",
-        f"Generated Lift MG file ({r['episodes']} episodes, {r['states']} states). The reference does what",
+        f"Generated Lift MG file ({r['episodes']} episodes, {r['states']} states). robomimic's script is its own",
+        "dataset_states_to_obs.py --shaped --done_mode 2 on the raw file, as robomimic users run it to get rewards",
+        "(observations, shaped rewards and dones written to a new HDF5 file). The robomimic-style reference does what",
         "robomimic's dataset_states_to_obs.py does: per demo a full env.reset() and an XML reset_to, per state",
         "set-state + forward + full observation extraction + reward + success. dtdata is `dtdata relabel` as a",
         "user runs it (store reads, env build, model loads, replay with fidelity checks, Parquet writes, commit;",
         "all three rewards). Each is a fresh process timed from start to exit, imports and env builds included;",
-        f"the three alternate for {r['repeats']} rounds. Ratios are of the medians (of the minimums in brackets).",
+        f"the four alternate for {r['repeats']} rounds. Ratios are of the medians (of the minimums in brackets).",
         "",
         "| run | seconds, median | best | states/s (median) | ratio |",
         "|---|---|---|---|---|",
+        *([f"| robomimic's script, 1 process | {own['median']:.2f} | {own['min']:.2f} | "
+           f"{own['states_per_s']:,.0f} | |"] if own else []),
         f"| reference, 1 process | {ref['median']:.2f} | {ref['min']:.2f} | {ref['states_per_s']:,.0f} | 1.0 |",
         f"| dtdata, 1 worker | {one['median']:.2f} | {one['min']:.2f} | {one['states_per_s']:,.0f} | "
-        f"{r['speedup_vs_reference']:.1f}x ({r['speedup_vs_reference_of_best']:.1f}x) the reference |",
+        f"{r['speedup_vs_reference']:.1f}x ({r['speedup_vs_reference_of_best']:.1f}x) the reference"
+        + (f", {r['speedup_vs_robomimic']:.1f}x ({r['speedup_vs_robomimic_of_best']:.1f}x) robomimic's script |"
+           if own else " |"),
         f"| dtdata, 2 workers | {two['median']:.2f} | {two['min']:.2f} | {two['states_per_s']:,.0f} | "
         f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         "",
@@ -66,6 +73,8 @@ def _targets(results: dict[str, Any]) -> str:
     """Each measured ratio beside the target it was built for, met or not."""
     relabel, sampler, train = results["relabel"], results["sampler"], results["train"]
     rows = [
+        ("relabel, 1 worker vs robomimic's dataset_states_to_obs.py", relabel.get("speedup_vs_robomimic"),
+         relabel.get("speedup_vs_robomimic_of_best"), 10.0),
         ("relabel, 1 worker vs robomimic-style reference", relabel["speedup_vs_reference"],
          relabel["speedup_vs_reference_of_best"], 10.0),
         ("relabel, 2 workers vs 1", relabel["scaling_2_vs_1"], relabel["scaling_2_vs_1_of_best"], 1.7),

@@ -20,6 +20,7 @@ import numpy as np
 
 from dtdata.errors import DtdataError, SimulationError
 from dtdata.sim import env as E
+from dtdata.sim import fast_signals as FS
 from dtdata.sim.models import ModelPatcher
 
 log = logging.getLogger(__name__)
@@ -54,12 +55,16 @@ class EpisodeSignals:
 class Replayer:
     """One robosuite env, reused across episodes, computing the signals that the rewards need."""
 
-    def __init__(self, env_args: dict[str, Any], task: str, signals: frozenset[str], *, fidelity: bool = True):
+    def __init__(self, env_args: dict[str, Any], task: str, signals: frozenset[str], *, fidelity: bool = True,
+                 fast: bool = True):
         self.env = E.make_env(env_args)
         self.task = task
         self.signals = signals
         self.fidelity = fidelity
         self._patcher: ModelPatcher | None = None
+        # signals from cached ids (sim/fast_signals.py) where the task has them, else robosuite's own
+        self._fast_name = env_args.get("env_name") if fast else None
+        self._fast: Any = None
 
     # --- model loading --------------------------------------------------------------------------------
 
@@ -73,6 +78,7 @@ class Replayer:
             return
         E.restore_model(self.env, xml)
         self._patcher = ModelPatcher(xml, self.env.sim.model._model)
+        self._fast = FS.build(self.env, self._fast_name) if self._fast_name else None
 
     # --- per episode ----------------------------------------------------------------------------------
 
@@ -94,7 +100,10 @@ class Replayer:
         if check:
             E.prime_observations(self.env)  # robomimic's first read sees the cache a model load leaves
         for k in range(n):
-            E.set_state(self.env, ep.states[k])
+            if self._fast is not None:
+                FS.light_forward(self.env, ep.states[k])
+            else:
+                E.set_state(self.env, ep.states[k])
             if check:
                 self._compare_obs(ep, k, obs_err)
             if k > 0:
@@ -112,7 +121,10 @@ class Replayer:
         return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err if check else None))
 
     def _signals_at(self, t: int, success: np.ndarray, dense: np.ndarray | None) -> None:
-        success[t], value = E.read_signals(self.env, dense=dense is not None)
+        if self._fast is not None:
+            success[t], value = self._fast(dense is not None)
+        else:
+            success[t], value = E.read_signals(self.env, dense=dense is not None)
         if dense is not None:
             dense[t] = value
 

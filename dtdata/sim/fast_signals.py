@@ -1,0 +1,103 @@
+"""Success and shaped reward from cached MuJoCo ids, for the tasks that have a fast path.
+
+robosuite's `reward()` and `_check_success()` stay the definition: a fast path repeats their arithmetic, in the
+same order and in float64, on the ids robosuite looks up by name on every call (its contact checks rebuild name
+lists each time), and tests hold it equal to robosuite's own, bit for bit, on every state of generated and
+robomimic-processed files. A task without an entry in FAST_SIGNALS is read through robosuite (sim.env).
+
+A fast path also states what it reads of the simulation: positions and contacts, so a replayed state needs
+MuJoCo's kinematics and collision detection only (`light_forward`), not the full forward pass.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+def _geom_ids(model: Any, names: Any) -> frozenset[int]:
+    """The ids of the named geoms (a name the model lacks matches no contact, as in robosuite)."""
+    import mujoco
+
+    ids = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names)
+    return frozenset(i for i in ids if i >= 0)
+
+
+def _grippers(env: Any) -> list[Any]:
+    gripper = env.robots[0].gripper
+    return list(gripper.values()) if isinstance(gripper, dict) else [gripper]
+
+
+def _contacts(data: Any) -> list[tuple[int, int]]:
+    n = int(data.ncon)
+    return list(zip(data.contact.geom1[:n].tolist(), data.contact.geom2[:n].tolist())) if n else []
+
+
+def _in_contact(contacts: list[tuple[int, int]], group: frozenset[int], other: frozenset[int]) -> bool:
+    """robosuite's check_contact(sim, group, other): some contact joins a geom of each."""
+    return any((a in group and b in other) or (b in group and a in other) for a, b in contacts)
+
+
+class LiftSignals:
+    """Lift's `_check_success()` and `reward()` with reward shaping on (robosuite 1.5, manipulation/lift.py)."""
+
+    def __init__(self, env: Any):
+        import mujoco
+
+        model = env.sim.model._model
+        self.env = env
+        self.data = env.sim.data._data
+        self.cube = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, env.cube.root_body)
+        self.table_height = env.model.mujoco_arena.table_offset[2]
+        cube_geoms = _geom_ids(model, env.cube.contact_geoms)
+        self.grippers = []
+        for g in _grippers(env):
+            site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, g.important_sites["grip_site"])
+            pads = [_geom_ids(model, g.important_geoms[k]) for k in ("left_fingerpad", "right_fingerpad")]
+            self.grippers.append((site, pads))
+        self.cube_geoms = cube_geoms
+
+    def success(self) -> bool:
+        return bool(self.data.xpos[self.cube][2] > self.table_height + 0.04)
+
+    def __call__(self, dense: bool) -> tuple[bool, float | None]:
+        success = self.success()
+        if not dense:
+            return success, None
+        reward = 0.0
+        if success:
+            reward = 2.25
+        else:
+            data = self.data
+            dist = min(np.linalg.norm(data.xpos[self.cube] - data.site_xpos[site]) for site, _ in self.grippers)
+            reward += 1 - np.tanh(10.0 * dist)
+            contacts = _contacts(data)
+            if any(all(_in_contact(contacts, pad, self.cube_geoms) for pad in pads) for _, pads in self.grippers):
+                reward += 0.25
+        scale = self.env.reward_scale
+        if scale is not None:
+            reward *= scale / 2.25
+        return success, float(reward)
+
+
+#: env name -> a builder of its fast signals from a live env (rebuilt whenever the env's model is replaced)
+FAST_SIGNALS: dict[str, Callable[[Any], Callable[[bool], tuple[bool, float | None]]]] = {"Lift": LiftSignals}
+
+
+def build(env: Any, env_name: str) -> Callable[[bool], tuple[bool, float | None]] | None:
+    """The fast signals of `env_name` on `env`, or None: read them through robosuite (sim.env.read_signals)."""
+    maker = FAST_SIGNALS.get(env_name)
+    return maker(env) if maker is not None else None
+
+
+def light_forward(env: Any, state: np.ndarray) -> None:
+    """Set a flattened state and compute what the fast signals and the fidelity observations read: body, site
+    and geom poses (mj_kinematics) and contacts (mj_collision). The caller has checked the state's width."""
+    import mujoco
+
+    env.sim.set_state_from_flattened(state)
+    model, data = env.sim.model._model, env.sim.data._data
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_collision(model, data)
