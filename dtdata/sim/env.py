@@ -385,20 +385,31 @@ def restore_observation_cache(env: Any, cache: dict[str, Any]) -> None:
     env._obs_cache = dict(cache)
 
 
-def observe_fidelity(env: Any) -> dict[str, dict[str, np.ndarray]]:
+def fidelity_plan(env: Any) -> tuple[str, list[str], list[str], list[str]]:
+    """What observe_fidelity updates, looked up once per model load: (prefix, eef sensors the object sensors
+    read, object sensors in robosuite's order, the active object sensors that make up `object`)."""
+    obs = env._observables
+    pf = env.robots[0].robot_model.naming_prefix
+    # the object sensors read only these two of the eef sensors from the cache; eef_pos is compared itself
+    eef = [n for n in obs if n in (f"{pf}eef_pos", f"{pf}eef_quat")]
+    objects = [n for n, o in obs.items() if o.modality == "object"]
+    active = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
+    return pf, eef, objects, active
+
+
+def observe_fidelity(env: Any, plan: tuple[str, list[str], list[str], list[str]] | None = None
+                     ) -> dict[str, dict[str, np.ndarray]]:
     """Only the observations fidelity compares (end-effector and object), in both OBS_MODES at once.
 
     Object sensors read other sensors' values from the observation cache: the end-effector pose, and in
     PickPlace the object pose and an inactive gripper-frame pose, both registered after the sensors that read
     them. One pass over the eef and object sensors in robosuite's order (inactive ones included) gives
     robomimic's single-pass values; a second pass over the object sensors gives the fresh ones (one pass left
-    Can's object-to-eef values off by up to 0.87 from the current state).
+    Can's object-to-eef values off by up to 0.87 from the current state). `plan`: fidelity_plan(env), kept
+    while the env's model stays loaded.
     """
     obs = env._observables
-    pf = env.robots[0].robot_model.naming_prefix
-    eef = [n for n in obs if n.startswith(pf) and "eef" in n]
-    objects = [n for n, o in obs.items() if o.modality == "object"]
-    active = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
+    pf, eef, objects, active = plan if plan is not None else fidelity_plan(env)
     out: dict[str, dict[str, np.ndarray]] = {}
     for mode, names in (("robomimic", eef + objects), ("fresh", objects)):
         for name in names:

@@ -96,18 +96,22 @@ class Replayer:
         success = np.zeros(n, dtype=bool)
         dense = np.zeros(n, dtype=np.float64) if want_dense else None
         check = self.fidelity and bool(ep.recorded_obs)
-        obs_err = {m: {k: 0.0 for k in ep.recorded_obs} for m in E.OBS_MODES}
+        seen: dict[str, dict[str, list[np.ndarray]]] = {m: {k: [] for k in ep.recorded_obs} for m in E.OBS_MODES}
         if check:
             E.prime_observations(self.env)  # robomimic's first read sees the cache a model load leaves
+            plan = E.fidelity_plan(self.env)
         for k in range(n):
             if self._fast is not None:
                 FS.light_forward(self.env, ep.states[k])
             else:
                 E.set_state(self.env, ep.states[k])
             if check:
-                self._compare_obs(ep, k, obs_err)
+                for mode, now in E.observe_fidelity(self.env, plan).items():
+                    for key, values in seen[mode].items():
+                        values.append(now[key])
             if k > 0:
                 self._signals_at(k - 1, success, dense)
+        obs_err = self._compare_obs(ep, seen) if check else None
         # a flattened state holds no controller state: rebuild it from the episode (E.restore_controllers), and
         # zero the solver warm start so the result does not depend on what the env replayed before
         self.env.sim.data.qacc_warmstart[:] = 0.0
@@ -118,7 +122,7 @@ class Replayer:
         signals = {"success": success}
         if dense is not None:
             signals["dense"] = dense
-        return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err if check else None))
+        return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err))
 
     def _signals_at(self, t: int, success: np.ndarray, dense: np.ndarray | None) -> None:
         if self._fast is not None:
@@ -128,15 +132,23 @@ class Replayer:
         if dense is not None:
             dense[t] = value
 
-    def _compare_obs(self, ep: EpisodeInput, k: int, err: dict[str, dict[str, float]]) -> None:
-        for mode, now in E.observe_fidelity(self.env).items():
-            for key, rec in ep.recorded_obs.items():
-                a, b = np.asarray(now[key], np.float64), np.asarray(rec[k], np.float64)
+    def _compare_obs(self, ep: EpisodeInput, seen: dict[str, dict[str, list[np.ndarray]]]
+                     ) -> dict[str, dict[str, float]]:
+        """Per mode and key, the worst state's largest difference between replayed and recorded values."""
+        err: dict[str, dict[str, float]] = {}
+        for mode, keys in seen.items():
+            err[mode] = {}
+            for key, values in keys.items():
+                a = np.asarray(values, np.float64)
+                b = np.asarray(ep.recorded_obs[key], np.float64)[: a.shape[0]]
                 d = np.abs(a - b)
                 if key == "object":
                     for sl in OBJECT_QUATERNIONS.get(self.task, []):
-                        d[sl] = np.minimum(d[sl], np.abs(a[sl] + b[sl]))
-                err[mode][key] = max(err[mode][key], float(d.max()))
+                        d[:, sl] = np.minimum(d[:, sl], np.abs(a[:, sl] + b[:, sl]))
+                worst = d.reshape(d.shape[0], -1).max(axis=1)
+                worst = worst[~np.isnan(worst)]  # a NaN state never raised the running maximum
+                err[mode][key] = max(0.0, float(worst.max())) if worst.size else 0.0
+        return err
 
     def _fidelity(self, ep: EpisodeInput, success: np.ndarray,
                   obs_err: dict[str, dict[str, float]] | None) -> dict[str, Any]:
