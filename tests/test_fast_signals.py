@@ -96,3 +96,30 @@ def test_task_without_fast_path_reads_robosuite(replayers):
     assert FS.build(replayers[True].env, "PickPlaceCan") is None
     assert "Lift" in FS.FAST_SIGNALS
     assert replayers[True]._fast is not None and replayers[False]._fast is None
+
+
+@pytest.mark.parametrize("kind", ["ph", "processed"])
+def test_lift_fast_observations_equal_robosuite_on_every_state(kind, generated, processed, replayers):
+    path = processed if kind == "processed" else generated[kind]
+    _, eps = _episodes(path)
+    rep = replayers[False]
+    env = rep.env
+    checked = 0
+    for ep in eps:
+        rep.load_model(ep.model_xml)
+        fast = FS.build(env, "Lift")
+        assert fast.observe is not None
+        E.prime_observations(env)
+        for state in ep.states:
+            FS.light_forward(env, state)
+            got = fast.observe()
+            E.set_state(env, state)
+            want = E.observe_fidelity(env)
+            assert got.keys() == want.keys() == set(E.OBS_MODES)
+            for mode in want:
+                assert got[mode].keys() == want[mode].keys() == set(FIDELITY_KEYS)
+                for key in want[mode]:
+                    assert got[mode][key].dtype == want[mode][key].dtype
+                    assert np.array_equal(got[mode][key], want[mode][key]), (kind, ep.episode, mode, key)
+            checked += 1
+    assert checked == sum(len(ep.states) for ep in eps) > 0

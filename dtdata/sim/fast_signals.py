@@ -58,6 +58,34 @@ class LiftSignals:
             pads = [_geom_ids(model, g.important_geoms[k]) for k in ("left_fingerpad", "right_fingerpad")]
             self.grippers.append((site, pads))
         self.cube_geoms = cube_geoms
+        self.observe = self._observe if self._observes_as_robosuite(env) else None
+
+    def _observes_as_robosuite(self, env: Any) -> bool:
+        """Whether `_observe` stands for sim.env.observe_fidelity on this env: one arm, robosuite's Lift object
+        sensors, unchanged (no corrupter, filter or delay; both modes then read the current state)."""
+        from robosuite.utils.observables import NO_CORRUPTION, NO_DELAY, NO_FILTER, Observable
+
+        obs = env._observables
+        pf = env.robots[0].robot_model.naming_prefix
+        arm = next(iter(env.robots[0].eef_site_id))
+        if len(self.grippers) != 1 or env.robots[0].eef_site_id[arm] != self.grippers[0][0]:
+            return False
+        objects = [n for n, o in obs.items() if o.modality == "object"]
+        active = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
+        names = [f"{pf}eef_pos", *objects]
+        plain = all(type(obs[n]) is Observable and obs[n]._corrupter is NO_CORRUPTION and obs[n]._filter is NO_FILTER
+                    and obs[n]._delayer is NO_DELAY for n in names)
+        return (plain and active == objects and len(objects) == 3 and objects[:2] == ["cube_pos", "cube_quat"]
+                and objects[2].endswith("gripper_to_cube_pos"))
+
+    def _observe(self) -> dict[str, dict[str, np.ndarray]]:
+        """observe_fidelity's values, from the cached ids: the eef site, the cube's pose and their difference."""
+        data = self.data
+        eef = np.array(data.site_xpos[self.grippers[0][0]])
+        cube = np.array(data.xpos[self.cube])
+        quat = np.array(data.xquat[self.cube])[[1, 2, 3, 0]]  # robosuite's convert_quat(q, to="xyzw")
+        values = {"robot0_eef_pos": eef, "object": np.concatenate([cube, quat, cube - eef])}
+        return {"robomimic": values, "fresh": values}
 
     def success(self) -> bool:
         return bool(self.data.xpos[self.cube][2] > self.table_height + 0.04)

@@ -100,13 +100,14 @@ class Replayer:
         if check:
             E.prime_observations(self.env)  # robomimic's first read sees the cache a model load leaves
             plan = E.fidelity_plan(self.env)
+        observe = getattr(self._fast, "observe", None)  # the fast path's own, where it reads them as robosuite
         for k in range(n):
             if self._fast is not None:
                 FS.light_forward(self.env, ep.states[k])
             else:
                 E.set_state(self.env, ep.states[k])
             if check:
-                for mode, now in E.observe_fidelity(self.env, plan).items():
+                for mode, now in (observe() if observe else E.observe_fidelity(self.env, plan)).items():
                     for key, values in seen[mode].items():
                         values.append(now[key])
             if k > 0:
