@@ -113,6 +113,40 @@ def profile_relabel(store_path: Path, workdir: Path) -> str:
     return s.getvalue()
 
 
+def replay_loop(hdf5: Path, repeats: int = 3) -> dict[str, Any]:
+    """The replay loop alone, in this process, on one core: every episode of the raw file through one warm
+    Replayer (model loads, per-state signals and fidelity, the final step), with the fast path and through
+    robosuite's own reward and success, alternating. States per second of each, and their ratio."""
+    import h5py
+
+    from benchmarks.timing import alternate, ratio
+    from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, Replayer
+
+    with h5py.File(hdf5, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        eps = [EpisodeInput(i, g.attrs["model_file"], g["states"][()], g["actions"][()],
+                            {k: g["obs"][k][()] for k in FIDELITY_KEYS if "obs" in g and k in g["obs"]},
+                            g["rewards"][()] if "rewards" in g else None)
+               for i, g in enumerate(f["data"][n] for n in sorted(f["data"], key=lambda n: int(n.split("_")[1])))]
+    signals = frozenset({"success", "dense"})
+    reps = {fast: Replayer(env_args, "lift", signals, fast=fast) for fast in (True, False)}
+    for rep in reps.values():
+        rep.replay(eps[0])  # warm: the first full model load
+
+    def side(rep: Replayer) -> float:
+        t0 = time.perf_counter()
+        for ep in eps:
+            rep.replay(ep)
+        return time.perf_counter() - t0
+
+    t = alternate({"fast": lambda: side(reps[True]), "robosuite": lambda: side(reps[False])}, repeats)
+    states = sum(len(ep.states) for ep in eps)
+    for v in t.values():
+        v["states_per_s"], v["states_per_s_best"] = states / v["median"], states / v["min"]
+    r = ratio(t["robosuite"], t["fast"])
+    return {"states": states, **t, "fast_vs_robosuite": r["median"], "fast_vs_robosuite_of_best": r["min"]}
+
+
 def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
     """Generate an MG file, convert it, then time the reference and robomimic's script and dtdata (1 and 2
     workers) on it, `repeats` rounds alternating the four; each side's min and median."""
@@ -162,6 +196,7 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3)
         "speedup_vs_robomimic_of_best": own["min"],
         "scaling_2_vs_1": scaling["median"],
         "scaling_2_vs_1_of_best": scaling["min"],
+        "replay_loop": replay_loop(files["mg"], repeats),
         "profile": profile_relabel(store, workdir),
     }
 

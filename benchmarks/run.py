@@ -54,6 +54,7 @@ def _relabel_section(r: dict[str, Any]) -> str:
         f"| dtdata, 2 workers | {two['median']:.2f} | {two['min']:.2f} | {two['states_per_s']:,.0f} | "
         f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         "",
+        *_replay_loop_lines(r.get("replay_loop")),
         "Where dtdata's single-worker time goes (cProfile, top functions by own time):",
         "",
         "```",
@@ -68,6 +69,17 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "build, which also caps the 2-worker gain: the workers are forked after it, and the driver shares the two",
         "cores with them. `--no-fidelity` skips the observation comparison.",
     ])
+
+
+def _replay_loop_lines(loop: dict[str, Any] | None) -> list[str]:
+    if not loop:
+        return []
+    fast, slow = loop["fast"], loop["robosuite"]
+    return [f"The replay loop alone (one warm Replayer in one process, one core, every episode: model loads, "
+            f"per-state signals and fidelity, final step; {loop['states']} states): "
+            f"{fast['states_per_s']:,.0f} states/s ({fast['states_per_s_best']:,.0f} best) with the fast path, "
+            f"{slow['states_per_s']:,.0f} through robosuite's reward and success: "
+            f"{loop['fast_vs_robosuite']:.2f}x ({loop['fast_vs_robosuite_of_best']:.2f}x).", ""]
 
 
 def _targets(results: dict[str, Any]) -> str:
@@ -91,6 +103,11 @@ def _targets(results: dict[str, Any]) -> str:
         else:
             lines.append(f"| {name} | {ratio:.2f}x | {best:.2f}x | {target:g}x | "
                          f"{'met' if ratio >= target else 'missed'} |")
+    loop = relabel.get("replay_loop")
+    if loop:
+        rate = loop["fast"]["states_per_s"]
+        lines.append(f"| relabel replay loop, states/s on one core | {rate:,.0f} | {loop['fast']['states_per_s_best']:,.0f} "
+                     f"| 8,000 | {'met' if rate >= 8000 else 'missed'} |")
     pct = sampler["sampler_pct_of_train_step"]
     lines.append(f"| sampler share of a training step | {pct:.2f}% | | < 5% | {'met' if pct < 5 else 'missed'} |")
     if "inspect" in results:
