@@ -9,7 +9,8 @@ import sys
 
 HEAVY = ("torch", "rerun", "ray")
 
-PROBE = """
+PROBE = f"""
+HEAVY = {HEAVY!r}
 import json, runpy, sys
 sys.argv = ["dtdata", "relabel", sys.argv[1], "--workers", sys.argv[2], "--json"]
 try:
@@ -18,9 +19,9 @@ except SystemExit as exc:
     code = exc.code
 else:
     code = 0
-heavy = sorted({m.split(".")[0] for m in sys.modules} & set(%r))
-print(json.dumps({"code": code, "heavy": heavy, "robosuite": "robosuite" in sys.modules}), file=sys.stderr)
-""" % (HEAVY,)
+heavy = sorted({{m.split(".")[0] for m in sys.modules}} & set(HEAVY))
+print(json.dumps({{"code": code, "heavy": heavy, "robosuite": "robosuite" in sys.modules}}), file=sys.stderr)
+"""
 
 
 def test_relabel_imports_no_torch_rerun_or_ray(generated_store, tmp_path):

@@ -32,7 +32,7 @@ def _grippers(env: Any) -> list[Any]:
 
 def _contacts(data: Any) -> list[tuple[int, int]]:
     n = int(data.ncon)
-    return list(zip(data.contact.geom1[:n].tolist(), data.contact.geom2[:n].tolist())) if n else []
+    return list(zip(data.contact.geom1[:n].tolist(), data.contact.geom2[:n].tolist(), strict=True)) if n else []
 
 
 def _in_contact(contacts: list[tuple[int, int]], group: frozenset[int], other: frozenset[int]) -> bool:
