@@ -29,43 +29,65 @@ def _table(rows: dict[str, Any]) -> str:
 
 def _relabel_section(r: dict[str, Any]) -> str:
     ref, one, two = r["reference"], r["dtdata_1"], r["dtdata_2"]
+    own = r.get("robomimic")
     return "\n".join([
         "## Relabel (replay of recorded states)",
         "",
-        f"Generated Lift MG file ({r['episodes']} episodes, {r['states']} states). The reference does what",
-        "robomimic's dataset_states_to_obs.py does: per demo a full env.reset() and an XML reset_to, per state",
+        f"Generated Lift MG file ({r['episodes']} episodes, {r['states']} states). robomimic's script is its own",
+        "dataset_states_to_obs.py --shaped --done_mode 2 on the raw file, as robomimic users run it to get rewards",
+        "(observations, shaped rewards and dones written to a new HDF5 file). The robomimic-style reference does",
+        "what that script does for rewards: per demo a full env.reset() and an XML reset_to, per state",
         "set-state + forward + full observation extraction + reward + success. dtdata is `dtdata relabel` as a",
         "user runs it (store reads, env build, model loads, replay with fidelity checks, Parquet writes, commit;",
         "all three rewards). Each is a fresh process timed from start to exit, imports and env builds included;",
-        f"the three alternate for {r['repeats']} rounds. Ratios are of the medians (of the minimums in brackets).",
+        f"the four alternate for {r['repeats']} rounds. Ratios are of the medians (of the minimums in brackets).",
         "",
         "| run | seconds, median | best | states/s (median) | ratio |",
         "|---|---|---|---|---|",
+        *([f"| robomimic's script, 1 process | {own['median']:.2f} | {own['min']:.2f} | "
+           f"{own['states_per_s']:,.0f} | |"] if own else []),
         f"| reference, 1 process | {ref['median']:.2f} | {ref['min']:.2f} | {ref['states_per_s']:,.0f} | 1.0 |",
         f"| dtdata, 1 worker | {one['median']:.2f} | {one['min']:.2f} | {one['states_per_s']:,.0f} | "
-        f"{r['speedup_vs_reference']:.1f}x ({r['speedup_vs_reference_of_best']:.1f}x) the reference |",
+        f"{r['speedup_vs_reference']:.1f}x ({r['speedup_vs_reference_of_best']:.1f}x) the reference"
+        + (f", {r['speedup_vs_robomimic']:.1f}x ({r['speedup_vs_robomimic_of_best']:.1f}x) robomimic's script |"
+           if own else " |"),
         f"| dtdata, 2 workers | {two['median']:.2f} | {two['min']:.2f} | {two['states_per_s']:,.0f} | "
         f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         "",
+        *_replay_loop_lines(r.get("replay_loop")),
         "Where dtdata's single-worker time goes (cProfile, top functions by own time):",
         "",
         "```",
         "\n".join(r["profile"].strip().splitlines()[:22]),
         "```",
         "",
-        "What is left: per state, MuJoCo's forward pass, robosuite's Python reward and success checks (its",
-        "contact checks rebuild name lists on every call: `correct_naming`) and the fidelity observations take",
-        "about a third each; per episode, the one env.step that produces the unstored final state (~10 ms).",
-        "Model loads are no longer a cost (patched in place, sim/models.py). About 2.5 s of every run is the",
-        "process start and the env build, which also caps the 2-worker gain: the workers are forked after it,",
-        "and the driver shares the two cores with them. `--no-fidelity` skips the observation comparison.",
+        "Per state, a task with a fast path (Lift: sim/fast_signals.py) reads success, the shaped reward and the",
+        "fidelity observations from cached MuJoCo ids after MuJoCo's kinematics and collision detection only;",
+        "tests hold them equal to robosuite's reward(), _check_success() and observables bit for bit. A task",
+        "without one (Can) goes through robosuite. What is left: per episode, the one env.step that produces the",
+        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~2.5 s of process start and env",
+        "build, which also caps the 2-worker gain: the workers are forked after it, and the driver shares the two",
+        "cores with them. `--no-fidelity` skips the observation comparison.",
     ])
+
+
+def _replay_loop_lines(loop: dict[str, Any] | None) -> list[str]:
+    if not loop:
+        return []
+    fast, slow = loop["fast"], loop["robosuite"]
+    return [f"The replay loop alone (one warm Replayer in one process, one core, every episode: model loads, "
+            f"per-state signals and fidelity, final step; {loop['states']} states): "
+            f"{fast['states_per_s']:,.0f} states/s ({fast['states_per_s_best']:,.0f} best) with the fast path, "
+            f"{slow['states_per_s']:,.0f} through robosuite's reward and success: "
+            f"{loop['fast_vs_robosuite']:.2f}x ({loop['fast_vs_robosuite_of_best']:.2f}x).", ""]
 
 
 def _targets(results: dict[str, Any]) -> str:
     """Each measured ratio beside the target it was built for, met or not."""
     relabel, sampler, train = results["relabel"], results["sampler"], results["train"]
     rows = [
+        ("relabel, 1 worker vs robomimic's dataset_states_to_obs.py", relabel.get("speedup_vs_robomimic"),
+         relabel.get("speedup_vs_robomimic_of_best"), 10.0),
         ("relabel, 1 worker vs robomimic-style reference", relabel["speedup_vs_reference"],
          relabel["speedup_vs_reference_of_best"], 10.0),
         ("relabel, 2 workers vs 1", relabel["scaling_2_vs_1"], relabel["scaling_2_vs_1_of_best"], 1.7),
@@ -81,6 +103,11 @@ def _targets(results: dict[str, Any]) -> str:
         else:
             lines.append(f"| {name} | {ratio:.2f}x | {best:.2f}x | {target:g}x | "
                          f"{'met' if ratio >= target else 'missed'} |")
+    loop = relabel.get("replay_loop")
+    if loop:
+        rate = loop["fast"]["states_per_s"]
+        lines.append(f"| relabel replay loop, states/s on one core | {rate:,.0f} | {loop['fast']['states_per_s_best']:,.0f} "
+                     f"| 8,000 | {'met' if rate >= 8000 else 'missed'} |")
     pct = sampler["sampler_pct_of_train_step"]
     lines.append(f"| sampler share of a training step | {pct:.2f}% | | < 5% | {'met' if pct < 5 else 'missed'} |")
     if "inspect" in results:

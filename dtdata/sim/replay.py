@@ -20,6 +20,7 @@ import numpy as np
 
 from dtdata.errors import DtdataError, SimulationError
 from dtdata.sim import env as E
+from dtdata.sim import fast_signals as FS
 from dtdata.sim.models import ModelPatcher
 
 log = logging.getLogger(__name__)
@@ -54,12 +55,16 @@ class EpisodeSignals:
 class Replayer:
     """One robosuite env, reused across episodes, computing the signals that the rewards need."""
 
-    def __init__(self, env_args: dict[str, Any], task: str, signals: frozenset[str], *, fidelity: bool = True):
+    def __init__(self, env_args: dict[str, Any], task: str, signals: frozenset[str], *, fidelity: bool = True,
+                 fast: bool = True):
         self.env = E.make_env(env_args)
         self.task = task
         self.signals = signals
         self.fidelity = fidelity
         self._patcher: ModelPatcher | None = None
+        # signals from cached ids (sim/fast_signals.py) where the task has them, else robosuite's own
+        self._fast_name = env_args.get("env_name") if fast else None
+        self._fast: Any = None
 
     # --- model loading --------------------------------------------------------------------------------
 
@@ -73,6 +78,7 @@ class Replayer:
             return
         E.restore_model(self.env, xml)
         self._patcher = ModelPatcher(xml, self.env.sim.model._model)
+        self._fast = FS.build(self.env, self._fast_name) if self._fast_name else None
 
     # --- per episode ----------------------------------------------------------------------------------
 
@@ -90,15 +96,25 @@ class Replayer:
         success = np.zeros(n, dtype=bool)
         dense = np.zeros(n, dtype=np.float64) if want_dense else None
         check = self.fidelity and bool(ep.recorded_obs)
-        obs_err = {m: {k: 0.0 for k in ep.recorded_obs} for m in E.OBS_MODES}
+        seen: dict[str, dict[str, list[np.ndarray]]] = {m: {k: [] for k in ep.recorded_obs} for m in E.OBS_MODES}
         if check:
             E.prime_observations(self.env)  # robomimic's first read sees the cache a model load leaves
+            plan = E.fidelity_plan(self.env)
+        observe = getattr(self._fast, "observe", None)  # the fast path's own, where it reads them as robosuite
+        # kinematics and contacts are all that the fast path reads; robosuite's observables get a full forward
+        light = self._fast is not None and (not check or observe is not None)
         for k in range(n):
-            E.set_state(self.env, ep.states[k])
+            if light:
+                FS.light_forward(self.env, ep.states[k])
+            else:
+                E.set_state(self.env, ep.states[k])
             if check:
-                self._compare_obs(ep, k, obs_err)
+                for mode, now in (observe() if observe else E.observe_fidelity(self.env, plan)).items():
+                    for key, values in seen[mode].items():
+                        values.append(now[key])
             if k > 0:
                 self._signals_at(k - 1, success, dense)
+        obs_err = self._compare_obs(ep, seen) if check else None
         # a flattened state holds no controller state: rebuild it from the episode (E.restore_controllers), and
         # zero the solver warm start so the result does not depend on what the env replayed before
         self.env.sim.data.qacc_warmstart[:] = 0.0
@@ -109,22 +125,33 @@ class Replayer:
         signals = {"success": success}
         if dense is not None:
             signals["dense"] = dense
-        return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err if check else None))
+        return EpisodeSignals(ep.episode, signals, self._fidelity(ep, success, obs_err))
 
     def _signals_at(self, t: int, success: np.ndarray, dense: np.ndarray | None) -> None:
-        success[t], value = E.read_signals(self.env, dense=dense is not None)
+        if self._fast is not None:
+            success[t], value = self._fast(dense is not None)
+        else:
+            success[t], value = E.read_signals(self.env, dense=dense is not None)
         if dense is not None:
             dense[t] = value
 
-    def _compare_obs(self, ep: EpisodeInput, k: int, err: dict[str, dict[str, float]]) -> None:
-        for mode, now in E.observe_fidelity(self.env).items():
-            for key, rec in ep.recorded_obs.items():
-                a, b = np.asarray(now[key], np.float64), np.asarray(rec[k], np.float64)
+    def _compare_obs(self, ep: EpisodeInput, seen: dict[str, dict[str, list[np.ndarray]]]
+                     ) -> dict[str, dict[str, float]]:
+        """Per mode and key, the worst state's largest difference between replayed and recorded values."""
+        err: dict[str, dict[str, float]] = {}
+        for mode, keys in seen.items():
+            err[mode] = {}
+            for key, values in keys.items():
+                a = np.asarray(values, np.float64)
+                b = np.asarray(ep.recorded_obs[key], np.float64)[: a.shape[0]]
                 d = np.abs(a - b)
                 if key == "object":
                     for sl in OBJECT_QUATERNIONS.get(self.task, []):
-                        d[sl] = np.minimum(d[sl], np.abs(a[sl] + b[sl]))
-                err[mode][key] = max(err[mode][key], float(d.max()))
+                        d[:, sl] = np.minimum(d[:, sl], np.abs(a[:, sl] + b[:, sl]))
+                worst = d.reshape(d.shape[0], -1).max(axis=1)
+                worst = worst[~np.isnan(worst)]  # a NaN state never raised the running maximum
+                err[mode][key] = max(0.0, float(worst.max())) if worst.size else 0.0
+        return err
 
     def _fidelity(self, ep: EpisodeInput, success: np.ndarray,
                   obs_err: dict[str, dict[str, float]] | None) -> dict[str, Any]:
