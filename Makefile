@@ -34,7 +34,7 @@ lint: install
 demo: install
 	DEMO=$(DEMO) bash scripts/demo.sh
 
-bench: install
+bench: install $(ORACLE)
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,bench]'
 	$(BIN)/python -m benchmarks.run
 

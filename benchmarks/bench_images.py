@@ -159,7 +159,7 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
 
 
 def bench_images(workdir: Path, demos: int = 120, scale: int = 4, seed: int = 0) -> dict[str, Any]:
-    """The issue's table at 1x and `scale`x, with what the targets ask of it."""
+    """The image-store table at 1x and `scale`x, with what the targets ask of it."""
     from dtdata.pipelines.generate import GenerateConfig
     from dtdata.pipelines.generate import run as generate
 
