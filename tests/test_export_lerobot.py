@@ -271,9 +271,9 @@ def test_a_failure_while_writing_leaves_no_output_and_keeps_the_old_one(image_st
     import shutil
 
     broken = tmp_path / "store"
-    shutil.copytree(image_store, broken)
+    shutil.copytree(image_store, broken, symlinks=True)
     entry = Store.open(broken).files("lift")[0]
-    frames = broken / entry["frames"]["part"]
+    frames = Store.open(broken).resolve(entry["frames"]["part"])
     table = pq.read_table(frames)
     pq.write_table(table.slice(0, table.num_rows - 3), frames)
     out = tmp_path / "out" / "ds"
