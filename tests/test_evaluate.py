@@ -75,7 +75,7 @@ def test_eval_json_fields(evaluated, run_dir):
     returns = [r["return"] for r in doc["rows"]]
     assert doc["return_mean"] == pytest.approx(np.mean(returns))
     assert doc["return_std"] == pytest.approx(np.std(returns))
-    assert [p.name for p in run_dir.glob(".*")] == [".rollouts.lock"]  # the swap's lock; nothing staged is left behind
+    assert not list(run_dir.glob(".*"))  # nothing staged is left behind
 
 
 def test_rollouts_are_a_store(evaluated, run_dir):

@@ -291,12 +291,9 @@ def write_rollouts(run_dir: Path, task: str, spec: Any, rollouts: list[Any]) -> 
         _convert_rollouts(h5, store_path, task, spec, rollouts)
         quality_pipeline.run(quality_pipeline.QualityConfig(store_path, task=task))
         old = work / "old"
-        from filelock import FileLock
-
-        with FileLock(run_dir / ".rollouts.lock"):  # two evaluations of one run swap in turn; the later one stays
-            if final.exists():
-                final.rename(old)
-            store_path.rename(final)
+        if final.exists():
+            final.rename(old)
+        store_path.rename(final)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return final
