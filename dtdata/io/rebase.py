@@ -208,8 +208,7 @@ def _table(path: Path | None) -> pa.Table | None:
 def _write(table: pa.Table, path: Path) -> None:
     from dtdata.io.store import write_table_atomic
 
-    path.unlink(missing_ok=True)  # a hard link of a committed file: never written through
-    write_table_atomic(table, path)
+    write_table_atomic(table, path)  # renamed over the entry: a hard-linked committed file is never written through
 
 
 def _changes(base: pl.DataFrame, other: pl.DataFrame) -> tuple[set[int], set[int], set[str]]:

@@ -28,23 +28,14 @@ def store_stage(config: Any, stages: Any, progress: Any) -> tuple[Path, tuple[st
             note.update(status="reused", detail="training from a store")
         return config.inputs[0], None
     store_path = Path(config.store) if config.store is not None else config.out / STORE_DIR
-    with stages.stage("convert") as note:
-        have = _converted_files(store_path)
-        todo = [p for p in config.inputs if have.get(p.name) != convert.file_sha256(p)]
-        if todo:
-            convert.run(convert.ConvertConfig(tuple(todo), store_path), _bar(progress))
-            note["detail"] = ", ".join(p.name for p in todo)
+    with stages.stage("convert") as note:  # convert itself skips the files the store holds unchanged (sha256)
+        result = convert.run(convert.ConvertConfig(tuple(config.inputs), store_path), _bar(progress))
+        done = [f.file for f in result.files if not f.skipped]
+        if done:
+            note["detail"] = ", ".join(done)
         else:
             note.update(status="reused", detail=f"{len(config.inputs)} files already in {store_path}")
     return store_path, tuple(p.name for p in config.inputs)
-
-
-def _converted_files(store_path: Path) -> dict[str, str | None]:
-    """name -> sha256 of every file converted into the store (empty if there is no store yet)."""
-    if not (store_path / S.MANIFEST).exists():
-        return {}
-    store = Store.open(store_path)
-    return {f["name"]: f.get("sha256") for t in store.tasks for f in store.files(t)}
 
 
 def relabel_stage(config: Any, store: Store, task: str, stages: Any, progress: Any) -> Store:
