@@ -22,7 +22,7 @@ RECORDED = "recorded"
 SOURCE = "source"
 LENGTH = "length"
 FILTER_KEYS = "filter_keys"
-SUCCESS_STEP = "success_step"
+SUCCESS_STEP = S.SUCCESS_STEP
 STEPS_SEEN = "steps_seen"  # steps counted per episode while aggregating; checked against `length`
 
 
@@ -315,7 +315,7 @@ class _Where:
 # --- rank statistics ----------------------------------------------------------------------------------------
 
 #: source tiers, best first, as ranks: PH above MH above MG
-TIER = {src: len(S.SOURCES) - i for i, src in enumerate(S.SOURCES)}
+TIER = S.TIER
 
 
 def _spearman(frame: pl.DataFrame, a: pl.Expr, b: pl.Expr) -> float | None:

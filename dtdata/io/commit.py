@@ -26,6 +26,7 @@ from filelock import FileLock, Timeout
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io.atomic import write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -116,12 +117,6 @@ def release_episode_ids(root: Path, first: int, end: int) -> None:
 
 
 # --- reading the manifest --------------------------------------------------------------------------------
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
-    os.replace(tmp, path)
-
 
 def read_manifest(root: Path) -> dict[str, Any] | None:
     mf = root / S.MANIFEST

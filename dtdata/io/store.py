@@ -28,27 +28,13 @@ from dtdata import schemas as S
 from dtdata.errors import StoreError
 from dtdata.io import commit as C
 from dtdata.io import rebase as RB
-from dtdata.io.commit import write_json_atomic
+from dtdata.io.atomic import partial_path, write_json_atomic, write_table_atomic
 from dtdata.io.layout import frames_columns, iter_file_steps
+from dtdata.io.manifest import FileEntry, ManifestEdits, TaskMeta, new_manifest
 
 log = logging.getLogger(__name__)
 
 PENDING_PART = RB.PENDING_PART
-
-
-def new_manifest() -> dict[str, Any]:
-    import dtdata
-
-    return {
-        "format": S.FORMAT_NAME,
-        "format_version": S.FORMAT_VERSION,
-        "tasks": {},
-        "provenance": {"dtdata": dtdata.__version__},
-    }
-
-
-def new_task_manifest(env_name: str) -> dict[str, Any]:
-    return {"env_name": env_name, "sources": {}, "files": [], "columns": {}, "rewards": {}, "selections": {}}
 
 
 class Store:
@@ -99,7 +85,17 @@ class Store:
     def tasks(self) -> list[str]:
         return list(self.manifest["tasks"])
 
+    def meta(self, task: str) -> TaskMeta:
+        """The task's manifest entry, typed (io/manifest.py); raises naming the tasks there are."""
+        return TaskMeta(task, self.task(task))
+
+    @property
+    def converted_at(self) -> str | None:
+        """When a file was last converted into the store (None: never)."""
+        return self.manifest.get("provenance", {}).get("converted_at")
+
     def task(self, task: str) -> dict[str, Any]:
+        """The task's raw manifest entry (the store's own layer; elsewhere `meta`)."""
         try:
             return self.manifest["tasks"][task]
         except KeyError:
@@ -146,9 +142,6 @@ class Store:
         if not path.exists():
             raise StoreError("missing episodes table", file=self.path / task / S.EPISODES_FILE)
         return pl.read_parquet(path, columns=list(columns) if columns else None)
-
-    def episodes_arrow(self, task: str) -> pa.Table:
-        return pq.read_table(self.task_dir(task) / S.EPISODES_FILE)
 
     def model_xml(self, task: str, sha256: str) -> str:
         return self.model_xmls(task, [sha256])[sha256]
@@ -210,12 +203,14 @@ class Store:
         for i in range(pf.num_row_groups):
             yield pf.read_row_group(i, columns=list(columns) if columns else None)
 
-    def iter_file_steps(self, entry: dict[str, Any], columns: Sequence[str] | None = None, *,
+    def iter_file_steps(self, entry: FileEntry | dict[str, Any], columns: Sequence[str] | None = None, *,
                         episodes: Sequence[int] | None = None) -> Iterator[pa.Table]:
         """One file's steps in order, in tables of whole episodes, the named columns from wherever they live.
 
         Holds at most one row group of each part (of the columns asked for): see `layout.iter_file_steps`.
         """
+        if isinstance(entry, FileEntry):
+            entry = dict(entry.raw)
         specs = self.column_specs(entry["part"].split("/", 1)[0]) if frames_columns(entry) else {}
         yield from iter_file_steps(self.resolve, entry, specs, columns, episodes)
 
@@ -232,7 +227,7 @@ class Store:
         return Transaction(self, command)
 
 
-class Transaction:
+class Transaction(ManifestEdits):
     """Stage changes to some task folders and the manifest; `commit()` swaps them in, all or nothing.
 
     `command` names the writer in the manifest's history, so a conflicting command can say who changed what.
@@ -333,7 +328,7 @@ class Transaction:
         chunks = {k: (v if isinstance(v, pa.ChunkedArray) else pa.chunked_array([v])) for k, v in columns.items()}
         keep = [f for f in src.schema_arrow if f.name not in columns]
         schema = pa.schema(keep + [pa.field(k, v.type) for k, v in chunks.items()])
-        tmp = self.staging / f".{uuid.uuid4().hex[:8]}.partial.parquet"
+        tmp = partial_path(self.staging / "steps.parquet")
         self.touch(part.split("/", 1)[0])
         lo = 0
         with pq.ParquetWriter(tmp, schema, compression="zstd") as writer:
@@ -362,6 +357,10 @@ class Transaction:
         joined = joined.sort_by(S.EPISODE)
         order = [c for c in eps.column_names if c not in new] + new
         write_table_atomic(joined.select(order), self.path_for(rel))
+
+    def episode_column_names(self, task: str) -> list[str]:
+        """The episodes columns as staged so far."""
+        return pq.read_schema(self.current(f"{task}/{S.EPISODES_FILE}")).names
 
     def drop_episode_columns(self, task: str, names: Sequence[str]) -> None:
         rel = f"{task}/{S.EPISODES_FILE}"
@@ -442,8 +441,3 @@ def episode_runs(ids: np.ndarray) -> list[tuple[int, int]]:
     cuts = (np.flatnonzero(np.diff(ids)) + 1).tolist()
     return list(zip([0, *cuts], [*cuts, len(ids)], strict=True))
 
-
-def write_table_atomic(table: pa.Table, path: Path, **kwargs: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
-    pq.write_table(table, tmp, compression="zstd", **kwargs)
-    os.replace(tmp, path)

@@ -24,7 +24,6 @@ import math
 import shutil
 import time
 import uuid
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ import numpy as np
 from dtdata import rewards as R
 from dtdata.errors import ConfigError, InputError
 from dtdata.io.store import write_json_atomic
+from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,6 @@ ROLLOUTS_DIR = "rollouts"
 EVAL_SOURCE = "eval"
 Z95 = 1.959963984540054  # standard normal quantile of 0.975
 
-Progress = Callable[..., None]  # (description, done, total)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,10 +30,10 @@ from dtdata.pipelines.evaluate import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE
 from dtdata.pipelines.train import METRICS as METRICS_FILE
 from dtdata.viz import cameras as C
 from dtdata.viz import episodes as V
+from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[str, int, int], None]
 DEFAULT_FILE = "inspect.rrd"  # written inside the inspected folder when no --save is given
 #: rewards whose percentile colours the episodes, in order of preference
 COLOR_PREFERENCE = ("semi-sparse", "dense", "sparse", Q.RECORDED)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,7 @@ from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError
 from dtdata.io.shards import ShardSet
 from dtdata.io.store import Store, Transaction, column_to_numpy, episode_runs
 from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
+from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +96,6 @@ def parse_rewards(spec: str) -> tuple[str, ...]:
     return names
 
 
-Progress = Callable[[str, int, int], None]
 
 
 def run(config: RelabelConfig, progress: Progress | None = None) -> RelabelResult:

@@ -16,7 +16,7 @@ import contextlib
 import logging
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,13 +29,13 @@ from dtdata.errors import ConfigError, InputError
 from dtdata.io.store import Store, write_json_atomic
 from dtdata.pipelines._data import DEFAULT_OBS_KEYS, DataSpec, TrainingData, horizon_for
 from dtdata.pipelines.evaluate import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE, EvaluateResult
+from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.parquet"
 STORE_DIR = "store"
-Progress = Callable[..., None]  # (description, done, total[, note])
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,8 @@ EPISODES_FILE = "episodes.parquet"
 MODELS_FILE = "models.parquet"
 STEPS_DIR = "steps"
 FRAMES_DIR = "frames"
-SOURCES = ("ph", "mh", "mg")
+SOURCES = ("ph", "mh", "mg")  # the dataset tiers, best first
+EVAL_SOURCE = "eval"  # the source of a run's recorded rollouts (`dtdata evaluate`)
 
 # steps columns
 EPISODE = "episode"
@@ -28,7 +29,6 @@ REWARD_PREFIX = "reward."
 
 # robomimic dataset path <-> steps column, for the renamed ones; everything else maps "/" -> "."
 _DATASET_TO_COLUMN = {"actions": ACTION, "states": STATE, "rewards": REWARD, "dones": DONE}
-_COLUMN_TO_DATASET = {v: k for k, v in _DATASET_TO_COLUMN.items()}
 STEP_KEY_COLUMNS = (EPISODE, STEP)
 
 
@@ -42,22 +42,16 @@ def reward_column(name: str) -> str:
 
 
 def return_column(name: str) -> str:
-    return "return." + name.replace("-", "_")
+    return RETURN_PREFIX + name.replace("-", "_")
 
 
 def percentile_column(name: str) -> str:
-    return "percentile." + name.replace("-", "_")
+    return PERCENTILE_PREFIX + name.replace("-", "_")
 
 
-# episodes columns
-EP_COLUMNS = (
-    "episode", "task", "source", "demo", "demo_index", "source_file", "length",
-    "filter_keys", "model_sha256", "ep_meta", "h5_attrs",
-)
-
-
-def task_dir(task: str) -> str:
-    return task
+RETURN_PREFIX = "return."
+PERCENTILE_PREFIX = "percentile."
+SUCCESS_STEP = "success_step"  # episodes column: the first step of success (quality)
 
 
 def steps_part_path(task: str, source: str, part: int) -> str:
@@ -148,3 +142,24 @@ def task_of(env_name: str) -> str:
         if name == env_name:
             return task
     return env_name.lower()
+
+
+# --- domain constants ----------------------------------------------------------------------------------
+
+#: robomimic's low-dim observation for the single-arm tasks (its bc_rnn low_dim configs)
+DEFAULT_OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+#: robomimic's rollout horizons per source (its Lift and Can configs); unknown sources get the longest
+SOURCE_HORIZONS = {"ph": 400, "mh": 500, "mg": 400}
+DEFAULT_HORIZON = max(SOURCE_HORIZONS.values())
+#: a source's tier: ph (proficient humans) above mh (multi-human) above mg (machine-generated); others 0
+TIER = {src: len(SOURCES) - i for i, src in enumerate(SOURCES)}
+
+
+def horizon_for(sources: list[str]) -> int:
+    """The evaluation horizon of a run: the longest of its training sources' horizons."""
+    return max((SOURCE_HORIZONS.get(s, DEFAULT_HORIZON) for s in sources), default=DEFAULT_HORIZON)
+
+
+def by_tier(sources) -> list[str]:
+    """Sources best tier first (ph, mh, mg), then any others by name."""
+    return sorted(sources, key=lambda s: (-TIER.get(s, 0), s))

@@ -20,7 +20,7 @@ import io
 import logging
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,10 +30,10 @@ from dtdata import schemas as S
 from dtdata.errors import StoreError
 from dtdata.io.store import Store
 from dtdata.viz import episodes as V
+from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[str, int, int], None]
 OBS_PREFIX = "obs/"
 IMAGE_SUFFIX = "_image"
 BATCH_BYTES = 64 << 20  # decoded frames held at once: episodes are read in batches of about this size

@@ -8,7 +8,7 @@ upright (`render_frame` flips MuJoCo's bottom-up rows). One env per source's env
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,10 +18,10 @@ from dtdata import schemas as S
 from dtdata.errors import SimulationError, StoreError
 from dtdata.io.store import Store
 from dtdata.viz import episodes as V
+from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[str, int, int], None]
 
 
 @dataclass(frozen=True)
