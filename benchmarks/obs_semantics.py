@@ -31,16 +31,17 @@ def measure(task: str, episodes: int, seed: int = 0) -> dict:
     from dtdata.pipelines import generate as G
     from dtdata.sim import env as E
     from dtdata.sim import scripted
+    from dtdata.sim.recorder import SOURCE_CODE, EpisodeSpec, Recorder
 
-    recorder = G.Recorder(task)
+    recorder = Recorder(task)
     env = recorder.env
     diffs: dict[str, list[np.ndarray]] = {"step() vs fresh": [], "step() vs robomimic": [], "robomimic vs fresh": []}
     for i in range(episodes):
         source = "ph" if i % 2 == 0 else "mg"
         skill = scripted.EXPERT if source == "ph" else scripted.sample_mg_skill(np.random.default_rng([seed, i]), i)
-        spec = G.EpisodeSpec(task, source, i, seed, skill, G.MAX_STEPS[task][source], 3, variant=0)
+        spec = EpisodeSpec(task, source, i, seed, skill, G.MAX_STEPS[task][source], 3, variant=0)
         recorder.load_variant(spec)
-        recorder._reseed(seed, G._SOURCE_CODE[source], i, 0)
+        recorder._reseed(seed, SOURCE_CODE[source], i, 0)
         env.hard_reset = False
         env.reset()
         E.refresh_controllers(env)

@@ -62,7 +62,7 @@ class Dataset:
 
     def selections(self, task: str | None = None) -> dict[str, dict]:
         """Named selections (from `dtdata select`) of a task, as the manifest describes them."""
-        return dict(self.store.task(self._task(task)).get("selections", {}))
+        return {k: v.to_dict() for k, v in self.store.meta(self._task(task)).selections.items()}
 
     def columns(self, task: str | None = None) -> list[str]:
         """The steps columns of a task (what `Selection.steps` can read)."""
@@ -112,7 +112,7 @@ class Dataset:
     def _task(self, task: str | None) -> str:
         if task is None:
             return self.store.only_task()
-        self.store.task(task)  # raises naming the tasks there are
+        self.store.meta(task)  # raises naming the tasks there are
         return task
 
 

@@ -426,7 +426,7 @@ def train(
     from dtdata.quality import parse_top
 
     def go():
-        from dtdata.pipelines._data import DEFAULT_OBS_KEYS
+        from dtdata.schemas import DEFAULT_OBS_KEYS
 
         config = pipeline.TrainPipelineConfig(
             inputs=tuple(inputs), out=out_dir, model=model, context=context, head=head, tokens=tokens, size=size,

@@ -129,7 +129,7 @@ def test_rollouts_replay_to_the_same_observations_and_rewards(evaluated, run_dir
 
 def test_policy_observations_are_those_of_the_recorded_states(evaluated, run_dir):
     """obs[t] the policy acted on == robomimic's obs of states[t] on the episode's model, key by key."""
-    from dtdata.pipelines._data import DEFAULT_OBS_KEYS
+    from dtdata.schemas import DEFAULT_OBS_KEYS
     from dtdata.sim import env as sim
 
     store = Store.open(run_dir / "rollouts")

@@ -44,10 +44,10 @@ def rollout_spec(run_dir: Path, horizon: int) -> RO.RolloutSpec:
     from dtdata.learn.trainer import load_policy
 
     info = E.read_run(run_dir)
-    checkpoint = run_dir / info["checkpoint"]
+    checkpoint = run_dir / info.checkpoint
     _, meta = load_policy(checkpoint)
-    data = info["data"]
-    return RO.RolloutSpec(checkpoint=str(checkpoint), env_args=info["env_args"], obs_keys=tuple(data["obs_keys"]),
+    data = info.data
+    return RO.RolloutSpec(checkpoint=str(checkpoint), env_args=info.env_args, obs_keys=tuple(data["obs_keys"]),
                           reward=data["reward"], reward_params=E.reward_params(data["reward_definition"]),
                           horizon=horizon, target_return=E.resolve_target("p95", meta.target_return))
 
@@ -143,7 +143,7 @@ def test_sliding_windows_are_the_training_samplers(played, run_dir, tmp_path):
     the training sampler's window at that step of the recorded rollout, read back as training reads a store."""
     from dtdata.learn.trainer import load_policy
     from dtdata.learn.windows import EpisodeArrays, WindowSampler
-    from dtdata.pipelines._data import DataSpec, load
+    from dtdata.pipelines.training_data import DataSpec, load
 
     spec, _, first, actor, ep = played
     assert first > 5 * CONTEXT

@@ -250,7 +250,7 @@ def test_evaluation_uses_the_training_data_semantics(can_stores, tmp_path):
         T.run(T.TrainPipelineConfig(inputs=(copy,), out=out, model="bc", steps=2, batch_size=8, warmup_steps=1,
                                     device="cpu",
                                     eval_episodes=0))
-        assert EV.training_obs_mode(json.loads((out / EV.RUN_FILE).read_text())) == (mode, "fidelity")
+        assert EV.training_obs_mode(EV.read_run(out)) == (mode, "fidelity")
         EV.run(EV.EvaluateConfig(out, episodes=1, horizon=3, record=False))
         written = json.loads((out / EV.EVAL_FILE).read_text())
         assert (written["obs_mode"], written["obs_mode_from"]) == (mode, "fidelity")

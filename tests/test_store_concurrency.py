@@ -122,7 +122,7 @@ def test_select_beside_another_writer(tmp_path, files, other):
 
                 # made before the convert: stale; made after it (select started once it had committed): not
                 last = s.task("lift")["history"][-1]["command"]
-                assert (select.stale_reason(s.task("lift"), "best") is not None) == (last == "convert")
+                assert (select.stale_reason(s.meta("lift"), "best") is not None) == (last == "convert")
 
 
 def test_readers_see_committed_snapshots_while_commits_run(tmp_path, files):

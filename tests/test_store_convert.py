@@ -42,7 +42,7 @@ def test_unchanged_file_is_skipped_keeping_everything(tmp_path):
     assert json.loads(out)["files"][0]["skipped"] is True
     assert (store / S.MANIFEST).read_text() == manifest  # no commit at all: ids, quality, selection kept
     assert pq.read_table(store / "lift" / S.EPISODES_FILE).equals(episodes)
-    assert select.stale_reason(Store.open(store).task("lift"), "best") is None
+    assert select.stale_reason(Store.open(store).meta("lift"), "best") is None
 
 
 def test_force_converts_again_and_marks_selections_stale(tmp_path):
@@ -53,7 +53,7 @@ def test_force_converts_again_and_marks_selections_stale(tmp_path):
     s = Store.open(store)
     after = s.episodes("lift")
     assert after.height == len(before) and set(after["episode"].to_list()).isdisjoint(before)
-    assert "converted" in select.stale_reason(s.task("lift"), "best")
+    assert "converted" in select.stale_reason(s.meta("lift"), "best")
     assert "stale" in _ok("info", str(store))
 
 
@@ -74,20 +74,20 @@ def test_changed_file_replaces_its_episodes_and_orphaned_models(tmp_path):
 
 
 def test_train_select_remakes_a_stale_selection(tmp_path):
-    from dtdata.pipelines import _stages
-    from dtdata.pipelines.train import _Stages
+    from dtdata.pipelines import stages as _stages
+    from dtdata.pipelines.stages import StageLog
 
     src, store = _prepared(tmp_path)
     _ok("convert", str(src), "--out", str(store), "--force")
     stale = Store.open(store)
-    assert select.stale_reason(stale.task("lift"), "best") is not None
+    assert select.stale_reason(stale.meta("lift"), "best") is not None
 
     class Config:
         top, select = None, "best"
 
-    stages = _Stages()
+    stages = StageLog()
     name, fresh = _stages.select_stage(Config(), stale, "lift", stages)
-    assert name == "best" and select.stale_reason(fresh.task("lift"), "best") is None
+    assert name == "best" and select.stale_reason(fresh.meta("lift"), "best") is None
     assert "made again" in stages.done[0].detail
     eps = fresh.episodes("lift")
     chosen = eps.filter(eps["filter_keys"].list.contains("best"))

@@ -14,7 +14,7 @@ from dtdata.cli import app
 from dtdata.errors import ConfigError
 from dtdata.io.store import Store
 from dtdata.pipelines import train as T
-from dtdata.pipelines._data import DEFAULT_OBS_KEYS, horizon_for
+from dtdata.schemas import DEFAULT_OBS_KEYS, horizon_for
 
 runner = CliRunner()
 

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from dtdata.errors import ConfigError, InputError
-from dtdata.pipelines.evaluate import EVAL_FILE, read_run
+from dtdata.io.runs import EvalRecord, RunRecord
 
 
 @dataclass(frozen=True)
@@ -59,14 +59,16 @@ def run(config: CompareConfig) -> CompareResult:
 
 
 def run_row(path: Path) -> RunRow:
-    info = read_run(path)
+    info = RunRecord.read(path)
     try:
-        data, resolved, train = info["data"], info["resolved"], info["train"]
+        if info.model is None:
+            raise KeyError("model")
+        data, resolved, train = info.data, info.resolved, info.train
         model_config = resolved["model_config"]
         sources = "+".join(data["by_source"])
         selection = resolved.get("selection")
         row = dict(
-            run=info.get("name") or path.name, path=str(path), model=info["model"],
+            run=info.name or path.name, path=str(path), model=info.model,
             context=int(model_config["context"]), head=model_config["head"],
             data=sources + (f" {selection}" if selection else ""), episodes=int(data["episodes"]),
             steps=int(data["steps"]), train_steps=int(train["steps"]), final_loss=float(train["final_loss"]),
@@ -77,18 +79,11 @@ def run_row(path: Path) -> RunRow:
 
 
 def _evaluation(path: Path) -> dict[str, Any]:
-    import json
-
-    eval_path = path / EVAL_FILE
-    if not eval_path.is_file():
+    ev = EvalRecord.read(path)
+    if ev is None:
         return {"evaluated": False}
-    try:
-        ev = json.loads(eval_path.read_text())
-        return {
-            "evaluated": True, "eval_episodes": int(ev["episodes"]), "successes": int(ev["successes"]),
-            "success_rate": float(ev["success_rate"]), "success_ci95": tuple(ev["success_ci95"]),
-            "return_mean": float(ev["return_mean"]), "return_std": float(ev["return_std"]),
-            "target_return": float(ev["target_return"]), "success_step_mean": ev.get("success_step_mean"),
-        }
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"is not an evaluation written by `dtdata evaluate` ({exc})", file=eval_path) from None
+    return {
+        "evaluated": True, "eval_episodes": ev.episodes, "successes": ev.successes, "success_rate": ev.success_rate,
+        "success_ci95": ev.success_ci95, "return_mean": ev.return_mean, "return_std": ev.return_std,
+        "target_return": ev.target_return, "success_step_mean": ev.success_step_mean,
+    }

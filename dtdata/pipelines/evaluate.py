@@ -31,16 +31,16 @@ from typing import Any
 import numpy as np
 
 from dtdata import rewards as R
+from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
-from dtdata.io.store import write_json_atomic
+from dtdata.io.runs import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE, RunRecord, write_eval
 from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
-RUN_FILE = "run.json"
-EVAL_FILE = "eval.json"
-ROLLOUTS_DIR = "rollouts"
-EVAL_SOURCE = "eval"
+__all__ = ["EVAL_FILE", "ROLLOUTS_DIR", "RUN_FILE", "EvaluateConfig", "EvaluateResult", "read_run", "run"]
+
+EVAL_SOURCE = S.EVAL_SOURCE
 Z95 = 1.959963984540054  # standard normal quantile of 0.975
 
 
@@ -135,14 +135,8 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def read_run(run_dir: Path) -> dict[str, Any]:
-    path = Path(run_dir) / RUN_FILE
-    if not path.is_file():
-        raise InputError(f"not a run folder (no {RUN_FILE}; make one with `dtdata train`)", file=run_dir)
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"is not valid JSON ({exc})", file=path) from None
+def read_run(run_dir: Path) -> RunRecord:
+    return RunRecord.read(run_dir)
 
 
 def resolve_target(spec: str | float, stats: dict[str, float]) -> float:
@@ -156,24 +150,22 @@ def resolve_target(spec: str | float, stats: dict[str, float]) -> float:
 
 def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateResult:
     from dtdata.learn.trainer import load_policy
-    from dtdata.pipelines._data import horizon_for
     from dtdata.pipelines._rollout import RolloutSpec
 
     t0 = time.perf_counter()
     run_info = read_run(config.run_dir)
-    checkpoint = config.run_dir / run_info["checkpoint"]
+    checkpoint = config.run_dir / run_info.checkpoint
     if not checkpoint.is_file():
         raise InputError("checkpoint is missing; train the run first", file=checkpoint)
     _, meta = load_policy(checkpoint)
-    data = run_info["data"]
     obs_mode, obs_mode_from = (config.obs_mode, "config") if config.obs_mode else training_obs_mode(run_info)
     spec = RolloutSpec(
         checkpoint=str(checkpoint.resolve()),
-        env_args=run_info["env_args"],
-        obs_keys=tuple(data["obs_keys"]),
-        reward=data["reward"],
-        reward_params=reward_params(data["reward_definition"]),
-        horizon=config.horizon or horizon_for(list(data["by_source"])),
+        env_args=run_info.env_args,
+        obs_keys=run_info.obs_keys,
+        reward=run_info.reward,
+        reward_params=reward_params(run_info.reward_definition),
+        horizon=config.horizon or S.horizon_for(run_info.sources),
         target_return=resolve_target(config.target_return, meta.target_return),
         device=config.device,
         obs_mode=obs_mode,
@@ -183,29 +175,29 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
     if config.record:
         if progress:
             progress("record rollouts", 0, 1)
-        rollouts_path = write_rollouts(config.run_dir, data["task"], spec, rollouts)
+        rollouts_path = write_rollouts(config.run_dir, run_info.task, spec, rollouts)
         if progress:
             progress("record rollouts", 1, 1)
     result = summarise(config, spec, rollouts, rollouts_path, time.perf_counter() - t0, obs_mode_from)
-    write_json_atomic(result.eval_path, _eval_json(result, config, run_info))
+    write_eval(config.run_dir, _eval_json(result, config, run_info))
     return result
 
 
-def training_obs_mode(run_info: dict[str, Any]) -> tuple[str, str]:
+def training_obs_mode(run_info: RunRecord) -> tuple[str, str]:
     """The observation semantics of a run's training sources, as relabel's fidelity check recorded them
     (`fidelity.obs_mode` of their episodes), and where it came from: ("robomimic" | "fresh", "fidelity"), or
     ("robomimic", "default") when nothing was recorded (fidelity off, or the store is gone)."""
     from dtdata.errors import DtdataError
     from dtdata.io.store import Store
 
-    resolved, column = run_info.get("resolved", {}), "fidelity.obs_mode"
+    resolved, column = run_info.resolved, "fidelity.obs_mode"
     try:
         eps = Store.open(Path(resolved["store"])).episodes(resolved["task"])
     except (KeyError, DtdataError, OSError):
         eps = None
     modes: dict[str, int] = {}
     if eps is not None and column in eps.columns:
-        sources = set(run_info.get("data", {}).get("by_source", {})) or set(eps["source"].unique().to_list())
+        sources = set(run_info.sources) or set(eps["source"].unique().to_list())
         for mode in eps.filter(eps["source"].is_in(sorted(sources)))[column].drop_nulls().to_list():
             if mode in ("robomimic", "fresh"):
                 modes[mode] = modes.get(mode, 0) + 1
@@ -258,16 +250,16 @@ def summarise(config: EvaluateConfig, spec: Any, rollouts: list[Any], rollouts_p
     )
 
 
-def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: dict[str, Any]) -> dict[str, Any]:
+def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: RunRecord) -> dict[str, Any]:
     d = result.to_dict()
     d.pop("run_dir")
     d.pop("eval_path")
     d["rollouts"] = ROLLOUTS_DIR if result.rollouts is not None else None
     successes = [r["success_step"] for r in result.rows if r["success"]]
     return {
-        "run": run_info.get("name"),
-        "model": run_info.get("model"),
-        "reward": run_info["data"]["reward"],
+        "run": run_info.name,
+        "model": run_info.model,
+        "reward": run_info.reward,
         "target_return_spec": config.target_return,
         "seed": config.seed,
         "workers": config.workers,
@@ -339,22 +331,20 @@ def _convert_rollouts(h5: Path, store_path: Path, task: str, spec: Any, rollouts
     """Convert the rollouts file as source `eval` and add the rewards computed online, in one transaction."""
     import pyarrow as pa
 
-    from dtdata import schemas as S
     from dtdata.io import robomimic as rm
+    from dtdata.io.ingest import add_robomimic_file
     from dtdata.io.store import Store
-    from dtdata.pipelines import convert
 
     store = Store.open_or_create(store_path)
     with store.transaction("evaluate") as txn, rm.RobomimicReader(h5) as reader:
-        # convert.run accepts only the dataset sources (ph, mh, mg); the file conversion itself is the same
-        convert._convert_file(txn, reader, task, EVAL_SOURCE, convert.ConvertConfig((h5,), store_path), None,
-                              time.perf_counter())
-        tm = txn.manifest["tasks"][task]
+        added = add_robomimic_file(txn, reader, S.EVAL_SOURCE, task=task)
         columns: dict[str, Any] = {}
+        definitions: dict[str, dict[str, Any]] = {}
         for name, definition in R.REWARDS.items():
             values = [definition.compute(r.signals(), spec.reward_params) for r in rollouts]
             columns[S.reward_column(name)] = pa.array(np.concatenate(values))
-            tm["rewards"][name] = R.definition(name, spec.reward_params, spec.env_args.get("env_kwargs", {}))
+            definitions[name] = R.definition(name, spec.reward_params, spec.env_args.get("env_kwargs", {}))
+        txn.set_rewards(task, definitions)
         columns[S.SUCCESS] = pa.array(np.concatenate([np.asarray(r.success, bool) for r in rollouts]))
-        txn.set_step_columns(tm["files"][0]["part"], columns)
+        txn.set_step_columns(added.entry.part, columns)
         txn.commit()

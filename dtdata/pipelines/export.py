@@ -15,6 +15,7 @@ import pyarrow as pa
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io import robomimic as rm
+from dtdata.io.manifest import FileEntry
 from dtdata.io.store import Store, column_to_numpy, episode_runs
 
 FORMATS = ("robomimic", "lerobot")
@@ -66,18 +67,18 @@ class ExportResult:
     steps: int
 
 
-def pick_file(store: Store, task: str | None, source: str | None, name: str | None) -> tuple[str, dict[str, Any]]:
+def pick_file(store: Store, task: str | None, source: str | None, name: str | None) -> tuple[str, FileEntry]:
     """The (task, file entry) that an export names, with a clear error when the choice is ambiguous."""
     tasks = [task] if task else store.tasks
-    entries = [(t, f) for t in tasks for f in store.files(t)]
+    entries = [(t, f) for t in tasks for f in store.meta(t).files()]
     if name is not None:
-        entries = [(t, f) for t, f in entries if f["name"] == name]
+        entries = [(t, f) for t, f in entries if f.name == name]
     if source is not None:
-        entries = [(t, f) for t, f in entries if f["source"] == source]
+        entries = [(t, f) for t, f in entries if f.source == source]
     if not entries:
         raise StoreError("holds no file that matches (see `dtdata info`)", file=store.path)
     if len(entries) > 1:
-        names = ", ".join(f"{t}/{f['name']}" for t, f in entries)
+        names = ", ".join(f"{t}/{f.name}" for t, f in entries)
         raise ConfigError(f"several files match ({names}); choose one with --file, --source or --task")
     return entries[0]
 
@@ -90,29 +91,30 @@ def run(config: ExportConfig):
         return export_lerobot.run(config)
     store = Store.open(config.store)
     task, entry = pick_file(store, config.task, config.source, config.file)
-    out = Path(config.out) if config.out is not None else Path.cwd() / entry["name"]
+    out = Path(config.out) if config.out is not None else Path.cwd() / entry.name
     if out.exists() and not config.force:
         raise ConfigError(f"{out} exists; pass --force to replace it")
+    attrs = entry.attrs()
     meta = rm.FileMeta(
-        root_attrs=rm.decode_attrs(entry["root_attrs"]),
-        data_attrs=rm.decode_attrs(entry["data_attrs"]),
-        masks={k: rm.decode_attr(v) for k, v in entry["masks"].items()},
+        root_attrs=rm.decode_attrs(attrs["root_attrs"]),
+        data_attrs=rm.decode_attrs(attrs["data_attrs"]),
+        masks={k: rm.decode_attr(v) for k, v in attrs["masks"].items()},
         demo_names=[],
-        extra={k: rm.decode_attr(v) for k, v in entry["extra"].items()},
-        extra_attrs={k: rm.decode_attrs(v) for k, v in entry["extra_attrs"].items()},
+        extra={k: rm.decode_attr(v) for k, v in attrs["extra"].items()},
+        extra_attrs={k: rm.decode_attrs(v) for k, v in attrs["extra_attrs"].items()},
     )
-    episodes = store.episodes(task).filter(source_file=entry["name"]).sort("demo_index")
+    episodes = store.episodes(task).filter(source_file=entry.name).sort("demo_index")
     steps = int(episodes["length"].sum())
     rm.write_file(out, meta, iter_demos(store, task, entry, episodes))
-    return ExportResult(out, entry["name"], episodes.height, steps)
+    return ExportResult(out, entry.name, episodes.height, steps)
 
 
-def iter_demos(store: Store, task: str, entry: dict[str, Any], episodes) -> Iterator[rm.Demo]:
+def iter_demos(store: Store, task: str, entry: FileEntry, episodes) -> Iterator[rm.Demo]:
     specs = store.column_specs(task)
     ep_by_id = {row["episode"]: row for row in episodes.iter_rows(named=True)}
     models: dict[str, str] = {}
     columns = [c for c in specs if c in store.steps_schema(task).names]
-    for group in store.iter_part_row_groups(entry["part"]):
+    for group in store.iter_part_row_groups(entry.part):
         ids = group[S.EPISODE].to_numpy()
         shas = {ep_by_id[int(i)]["model_sha256"] for i in np.unique(ids) if int(i) in ep_by_id} - {None}
         if shas - models.keys():
@@ -120,7 +122,7 @@ def iter_demos(store: Store, task: str, entry: dict[str, Any], episodes) -> Iter
         for lo, hi in episode_runs(ids):
             row = ep_by_id.get(int(ids[lo]))
             if row is None:
-                raise StoreError("steps hold an episode the episodes table does not", file=entry["part"], episode=int(ids[lo]))
+                raise StoreError("steps hold an episode the episodes table does not", file=entry.part, episode=int(ids[lo]))
             part = group.slice(lo, hi - lo)
             yield _demo_from(row, part, specs, columns, models)
 

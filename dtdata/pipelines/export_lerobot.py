@@ -24,7 +24,7 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError
 from dtdata.io import lerobot as lr
 from dtdata.io.store import Store, column_to_numpy, episode_runs
-from dtdata.pipelines._data import DEFAULT_OBS_KEYS, known_selections
+from dtdata.pipelines.training_data import known_selections
 
 log = logging.getLogger(__name__)
 
@@ -68,11 +68,11 @@ def run(config: Any) -> LeRobotResult:
 
 def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
     """Everything checked before anything is written: episodes, columns, features."""
-    tm = store.task(task)
+    meta = store.meta(task)
     schema = store.steps_schema(task)
     specs = store.column_specs(task)
     episodes = _choose(store, task, config)
-    keys = config.state_keys or tuple(k for k in DEFAULT_OBS_KEYS if f"obs.{k}" in schema.names)
+    keys = config.state_keys or tuple(k for k in S.DEFAULT_OBS_KEYS if f"obs.{k}" in schema.names)
     obs_keys = sorted(c.removeprefix("obs.") for c in schema.names if c.startswith("obs."))
     for key in keys:
         if f"obs.{key}" not in schema.names:
@@ -83,10 +83,10 @@ def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
         raise ConfigError(f"--state-keys: task {task!r} has none of the default keys; name some ({', '.join(obs_keys)})")
     if config.reward is None:
         reward_col = S.REWARD
-    elif config.reward in tm["rewards"]:
+    elif config.reward in meta.rewards:
         reward_col = S.reward_column(config.reward)
     else:
-        have = ", ".join(tm["rewards"]) or "none; run `dtdata relabel` first"
+        have = ", ".join(meta.rewards) or "none; run `dtdata relabel` first"
         raise ConfigError(f"--reward: task {task!r} has no relabelled reward {config.reward!r} (relabelled: {have})")
     cameras = tuple(c for c, spec in specs.items() if c.startswith("obs.") and np.dtype(spec.dtype) == np.uint8
                     and len(spec.shape) == 3 and spec.shape[-1] in (1, 3))
@@ -102,7 +102,7 @@ def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
         features[IMAGE_PREFIX + _camera(col)] = lr.Feature("image", tuple(specs[col].shape), ["height", "width", "channels"])
     return {"episodes": episodes, "state_keys": tuple(keys), "reward": config.reward or "recorded",
             "reward_col": reward_col, "cameras": tuple(_camera(c) for c in cameras), "camera_cols": cameras,
-            "features": features, "env_name": tm["env_name"], "sources": tm["sources"]}
+            "features": features, "env_name": meta.env_name, "env_args": meta.env_args()}
 
 
 def _choose(store: Store, task: str, config: Any):
@@ -134,7 +134,7 @@ def _camera(column: str) -> str:
 
 def _write(store: Store, task: str, plan: dict[str, Any], root: Path, config: Any) -> int:
     features = plan["features"]
-    env_args = next(iter(plan["sources"].values()), {}).get("env_args", {})
+    env_args = plan["env_args"]
     robots = (env_args.get("env_kwargs") or {}).get("robots")
     robot_type = robots[0] if isinstance(robots, list) and robots else robots
     text = config.task_text or plan["env_name"]
@@ -144,10 +144,10 @@ def _write(store: Store, task: str, plan: dict[str, Any], root: Path, config: An
     columns += [c for c in (S.STATE, S.SUCCESS) if c in store.steps_schema(task).names]
     chosen = plan["episodes"]
     rows = {r[S.EPISODE]: r for r in chosen.iter_rows(named=True)}
-    extra_cols = [c for c in chosen.columns if c in EPISODE_COLUMNS or c.startswith(("return.", "percentile."))]
+    extra_cols = [c for c in chosen.columns if c in EPISODE_COLUMNS or c.startswith((S.RETURN_PREFIX, S.PERCENTILE_PREFIX))]
     specs = store.column_specs(task)
-    for entry in store.files(task):
-        ids = chosen.filter(chosen["source_file"] == entry["name"])[S.EPISODE].to_list()
+    for entry in store.meta(task).files():
+        ids = chosen.filter(chosen["source_file"] == entry.name)[S.EPISODE].to_list()
         if not ids:
             continue
         for table in store.iter_file_steps(entry, columns, episodes=ids):

@@ -8,7 +8,7 @@ One file per source, each as robomimic ships them:
 
 Each episode runs on the model compiled from its recorded `model_file`, so replaying a file's states through
 its own model reproduces its dynamics. `states[t]` precede `actions[t]`. Everything else is what robomimic's
-dataset_states_to_obs.py writes from those states (`extract`): `obs[t]` and `next_obs[t]` are its low-dim
+dataset_states_to_obs.py writes from those states (`sim.recorder.extract`): `obs[t]` and `next_obs[t]` are its low-dim
 observations of states[t] and s_{t+1} in its single-pass semantics (sim.env OBS_MODES "robomimic": fresh
 sim data, zero ctrl, Can's lagging object-to-eef reads included); `rewards` are env.reward() of the forwarded
 s_{t+1} (sparse, or shaped as `--shaped` gives them in `*_mg_dense.hdf5`), dones its done mode 2 for PH and
@@ -24,17 +24,18 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from dtdata.errors import ConfigError
+from dtdata.progress import Progress
+from dtdata.sim.recorder import SOURCE_CODE, Episode, EpisodeSpec, Recorder, init_worker, record_in_worker
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +47,6 @@ N_OPERATORS = 6
 MODEL_VARIANTS = 5  # distinct model XMLs (object sizes) per file
 VALID_RATIO = 0.1
 PERCENT_SUBSETS = (20, 50)
-_SOURCE_CODE = {"ph": 0, "mh": 1, "mg": 2}  # folded into every episode's seed
 
 
 @dataclass(frozen=True)
@@ -92,36 +92,7 @@ class GenerateResult:
     rows: list[dict]  # per file: source, file, episodes, successes, success_rate, mean_length, steps, seconds
 
 
-@dataclass(frozen=True)
-class EpisodeSpec:
-    """Everything one episode depends on: it is recorded identically in any process, in any order."""
-
-    task: str
-    source: str
-    index: int
-    seed: int
-    skill: Any  # dtdata.sim.scripted.Skill
-    max_steps: int
-    stop_after_success: int  # steps recorded after the first success; -1 records to max_steps
-    variant: int = 0  # which of the file's model variants (object sizes) the episode runs on
-
-
-@dataclass
-class Episode:
-    spec: EpisodeSpec
-    model_file: str
-    states: np.ndarray  # [N, 1+nq+nv] float64, before actions[t]
-    actions: np.ndarray  # [N, 7] float64 in [-1, 1]
-    final_state: np.ndarray  # [1+nq+nv] the state after the last action, s_N
-    # what extract() reads from the states, as robomimic's dataset_states_to_obs.py does:
-    rewards: np.ndarray | None = None  # [N] float64, env.reward() at s_{t+1}, reward_shaping False
-    rewards_dense: np.ndarray | None = None  # [N] float64, the same with reward_shaping True (--shaped)
-    success: np.ndarray | None = None  # [N] bool, the task's check at s_{t+1}
-    obs: dict[str, np.ndarray] = field(default_factory=dict)  # key -> [N+1, ...]: states[0..N-1] and s_N
-    seconds: float = 0.0
-
-
-def run(config: GenerateConfig, progress: Callable[[str, int, int], None] | None = None) -> GenerateResult:
+def run(config: GenerateConfig, progress: Progress | None = None) -> GenerateResult:
     """Roll out, record and write every file of `config`; returns the files and a summary row per file.
 
     Sources are recorded and written one after the other, so memory holds one source's episodes at a time.
@@ -167,7 +138,7 @@ def _specs(config: GenerateConfig, source: str) -> list[EpisodeSpec]:
             skill = scripted.OPERATORS[names[i // (n // N_OPERATORS)]]
             after = skill.linger
         else:
-            skill_rng = np.random.default_rng([config.seed, _SOURCE_CODE[source], i, 2])
+            skill_rng = np.random.default_rng([config.seed, SOURCE_CODE[source], i, 2])
             skill, after = scripted.sample_mg_skill(skill_rng, i), 0
         variant = i * MODEL_VARIANTS // n  # contiguous blocks: one model load per block
         out.append(EpisodeSpec(config.task, source, i, config.seed, skill, limit, after, variant))
@@ -185,126 +156,9 @@ def _episode_runner(config: GenerateConfig) -> Iterator[Callable[[list[EpisodeSp
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # MuJoCo state and forked parents do not mix well
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker,
                              initargs=(config.task,)) as pool:
-        yield lambda specs: pool.map(_record_in_worker, specs, chunksize=1)
-
-
-_WORKER: Recorder | None = None
-
-
-def _init_worker(task: str) -> None:
-    global _WORKER
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER = Recorder(task)
-
-
-def _record_in_worker(spec: EpisodeSpec) -> Episode:
-    assert _WORKER is not None
-    return _WORKER.record(spec)
-
-
-class Recorder:
-    """One env and the model variants it has built; records episodes from their specs alone.
-
-    Building an episode's own model XML costs two compiles (robosuite's, then the recorded XML's), about
-    0.3 s: more than a fast expert episode. So each file draws its object sizes for `MODEL_VARIANTS` models
-    and episodes reuse them; placement and joint noise are drawn per episode on a soft reset.
-    """
-
-    def __init__(self, task: str) -> None:
-        from dtdata.sim.env import default_env_args, make_env
-
-        self.task = task
-        # The make-time seed only fixes the env's start-up draws: every model and episode reseeds.
-        self.env = make_env(default_env_args(task, reward_shaping=False), seed=0)
-        self._xml: dict[tuple[int, str, int], str] = {}
-        self._loaded: tuple[int, str, int] | None = None
-
-    def _reseed(self, *key: int) -> None:
-        # Reseeding the env's generator in place reaches every sampler holding it (object size, placement,
-        # joint noise), whatever happened in this env before.
-        self.env.rng.bit_generator.state = np.random.default_rng(list(key)).bit_generator.state
-
-    def load_variant(self, spec: EpisodeSpec) -> str:
-        """Load the model of `spec`'s variant (built on first use) and return its recorded XML."""
-        from dtdata.sim.env import restore_model
-
-        key = (spec.seed, spec.source, spec.variant)
-        if key not in self._xml:
-            self._reseed(spec.seed, _SOURCE_CODE[spec.source], spec.variant, 3)
-            self.env.hard_reset = True
-            self.env.reset()  # a hard reset builds the model from freshly drawn object sizes
-            self._xml[key] = self.env.sim.model.get_xml()
-            self._loaded = None
-        if self._loaded != key:
-            # Run on the model compiled from the recorded XML: it differs from the live one in the last
-            # digits, enough to change contact-heavy steps, and a file should replay its own dynamics.
-            restore_model(self.env, self._xml[key])
-            self._loaded = key
-        return self._xml[key]
-
-    def record(self, spec: EpisodeSpec) -> Episode:
-        from dtdata.sim import env as sim
-
-        started = time.perf_counter()
-        env = self.env
-        model_file = self.load_variant(spec)
-        self._reseed(spec.seed, _SOURCE_CODE[spec.source], spec.index, 0)
-        env.hard_reset = False
-        env.reset()  # soft: fresh sim data, controllers and gripper; object placement and joint noise drawn
-        sim.refresh_controllers(env)
-        ep = rollout(env, spec, model_file)
-        extract(env, ep)
-        ep.seconds = time.perf_counter() - started
-        return ep
-
-
-def rollout(env: Any, spec: EpisodeSpec, model_file: str) -> Episode:
-    """Run `spec`'s policy from the env's current state until it stops; what is read from states is extract's."""
-    from dtdata.sim import env as sim
-    from dtdata.sim import scripted
-
-    code = _SOURCE_CODE[spec.source]
-    policy = scripted.PickPolicy(spec.skill, np.random.default_rng([spec.seed, code, spec.index, 1]),
-                                 scripted.task_geometry(env, spec.task))
-    states, actions = [], []
-    first_success: int | None = None
-    for t in range(spec.max_steps):
-        states.append(sim.get_state(env))
-        action = policy.act(*scripted.task_inputs(env, spec.task))
-        env.step(action)
-        actions.append(action)
-        if first_success is None and env._check_success():
-            first_success = t
-        if first_success is not None and t - first_success >= spec.stop_after_success >= 0:
-            break
-    return Episode(spec, model_file, np.array(states), np.array(actions, dtype=np.float64),
-                   final_state=sim.get_state(env))
-
-
-def extract(env: Any, ep: Episode) -> None:
-    """Observations, rewards and success of every recorded state, as dataset_states_to_obs.py reads them.
-
-    From freshly reset sim data (zero ctrl) with the observation cache a model load leaves, each state is set
-    and forwarded and read once (sim.env OBS_MODES "robomimic"); the rewards are env.reward() of s_{t+1}, the
-    final one of the true s_N.
-    """
-    from dtdata.sim import env as sim
-
-    states = np.concatenate([ep.states, ep.final_state[None]])
-    env.sim.reset()
-    sim.prime_observations(env)
-    rows, sparse, dense, success = [], [], [], []
-    for k, state in enumerate(states):
-        sim.set_state(env, state)
-        rows.append(sim.observe(env, "robomimic"))
-        if k > 0:
-            sparse.append(sim.read_reward(env, shaped=False))
-            dense.append(sim.read_reward(env, shaped=True))
-            success.append(bool(env._check_success()))
-    ep.obs = {key: np.stack([r[key] for r in rows]) for key in rows[0]}
-    ep.rewards, ep.rewards_dense, ep.success = np.array(sparse), np.array(dense), np.array(success)
+        yield lambda specs: pool.map(record_in_worker, specs, chunksize=1)
 
 
 def _demo(ep: Episode, name: str, dense: bool) -> Any:
@@ -347,7 +201,7 @@ def _masks(names: list[str], eps: list[Episode], source: str, seed: int) -> dict
     """robomimic's filter keys: train/valid everywhere; percent subsets in PH and MH; operator keys in MH."""
     from dtdata.io.robomimic import make_mask
 
-    rng = np.random.default_rng([seed, _SOURCE_CODE[source], 99])
+    rng = np.random.default_rng([seed, SOURCE_CODE[source], 99])
     keys: dict[str, list[str]] = dict(zip(("train", "valid"), _split(names, rng), strict=True))
     if source in ("ph", "mh"):
         for pct in PERCENT_SUBSETS:

@@ -11,6 +11,7 @@ import numpy as np
 from dtdata import schemas as S
 from dtdata.errors import InputError
 from dtdata.io import robomimic as rm
+from dtdata.io.manifest import selection_stale_reason
 from dtdata.io.store import Store
 
 
@@ -94,29 +95,23 @@ def _store_info(store: Store) -> InfoResult:
     selections: dict[str, dict[str, Any]] = {}
     env: dict[str, str] = {}
     for task in store.tasks:
-        tm = store.task(task)
-        env[task] = tm["env_name"]
+        meta = store.meta(task)
+        env[task] = meta.env_name
         eps = store.episodes(task)
-        for src in sorted(eps["source"].unique().to_list(), key=_source_order):
+        for src in S.by_tier(eps["source"].unique().to_list()):
             sub = eps.filter(source=src)
             succ = float(sub["success"].mean()) if "success" in sub.columns else None
-            files = [f["name"] for f in store.files(task, [src])]
+            files = [f.name for f in meta.files([src])]
             sources.append(
                 SourceInfo(task, src, files, sub.height, int(sub["length"].sum()), float(sub["length"].mean()), succ)
             )
-        for col, spec in tm["columns"].items():
-            columns[f"{task}/{col}"] = {"dataset": spec["dataset"], "dtype": spec["dtype"], "shape": spec["shape"]}
+        for col, spec in meta.columns.items():
+            columns[f"{task}/{col}"] = {"dataset": spec.dataset, "dtype": spec.dtype, "shape": list(spec.shape)}
         for keys in eps["filter_keys"].to_list():
             for k in keys:
                 masks[k] = masks.get(k, 0) + 1
-        rewards[task] = dict(tm["rewards"])
-        for name, sel in tm.get("selections", {}).items():
-            from dtdata.pipelines import select
-
-            stale = select.stale_reason(tm, name)
-            selections[f"{task}/{name}"] = {**sel, **({"stale": stale} if stale else {})}
+        rewards[task] = meta.rewards
+        for name, sel in meta.selections.items():
+            stale = selection_stale_reason(meta, name)
+            selections[f"{task}/{name}"] = {**sel.to_dict(), **({"stale": stale} if stale else {})}
     return InfoResult(store.path, "store", sources, columns, dict(sorted(masks.items())), rewards, selections, env)
-
-
-def _source_order(src: str) -> int:
-    return S.SOURCES.index(src) if src in S.SOURCES else len(S.SOURCES)

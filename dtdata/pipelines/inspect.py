@@ -12,7 +12,6 @@ The rerun work is `dtdata.viz`'s; this module chooses what to show and where it 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -25,12 +24,11 @@ import polars as pl
 from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError, StoreError
+from dtdata.io.runs import ROLLOUTS_DIR, RunRecord, is_run_dir, read_eval_json
 from dtdata.io.store import Store
-from dtdata.pipelines.evaluate import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE
-from dtdata.pipelines.train import METRICS as METRICS_FILE
+from dtdata.progress import Progress
 from dtdata.viz import cameras as C
 from dtdata.viz import episodes as V
-from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +123,7 @@ def run(config: InspectConfig, progress: Progress | None = None) -> InspectResul
     from dtdata.viz import log as L
 
     t0 = time.perf_counter()
-    shown = _Shown.of_run(config) if (config.path / RUN_FILE).is_file() else _Shown.of_store(config, config.path)
+    shown = _Shown.of_run(config) if is_run_dir(config.path) else _Shown.of_store(config, config.path)
     signals = V.signals_of(shown.views)
     layout = blueprint.build(shown.views, signals, render=config.render, cameras=[c.name for c in shown.cameras],
                              training=shown.training_names, run_doc=shown.kind == "run")
@@ -216,8 +214,8 @@ class _Shown:
     @classmethod
     def of_run(cls, config: InspectConfig) -> _Shown:
         run_dir = config.path
-        run_info = _read_json(run_dir / RUN_FILE)
-        trained = run_info.get("data", {}).get("reward")
+        run_info = RunRecord.read(run_dir)
+        trained = run_info.data.get("reward")
         rollouts = run_dir / ROLLOUTS_DIR
         if (rollouts / S.MANIFEST).is_file():
             shown = cls.of_store(config, rollouts, trained=trained, kind="run")
@@ -225,8 +223,8 @@ class _Shown:
             log.info("%s has no rollouts (run `dtdata evaluate %s`); showing training only", run_dir, run_dir)
             shown = cls("run", f"{run_dir.name}: no rollouts", chosen="no rollouts")
         shown.kind = "run"
-        shown.metrics = read_metrics(run_dir / run_info.get("metrics", METRICS_FILE))
-        evaluation = _read_json(run_dir / EVAL_FILE) if (run_dir / EVAL_FILE).is_file() else None
+        shown.metrics = read_metrics(run_dir / run_info.metrics)
+        evaluation = read_eval_json(run_dir)
         shown.run_text = run_markdown(run_dir, run_info, evaluation, shown.metrics)
         shown.training_names = [f"{V.TRAIN}/{V.signal_name(c)}" for c in training_columns(shown.metrics)]
         return shown
@@ -287,13 +285,9 @@ def choose_episodes(episodes: pl.DataFrame, ids: tuple[int, ...], where: str | N
                     "--episode, --where and --max-episodes choose others")
 
 
-def _source_order(sources: list[str]) -> list[str]:
-    return sorted(sources, key=lambda s: (-Q.TIER.get(s, 0), s))
-
-
 def _source_counts(frame: pl.DataFrame) -> list[tuple[str, int]]:
     counts = dict(frame.group_by(Q.SOURCE).len().iter_rows())
-    return [(s, counts[s]) for s in _source_order(list(counts))]
+    return [(s, counts[s]) for s in S.by_tier(counts)]
 
 
 def _best_first(frame: pl.DataFrame, rank_by: str | None) -> pl.DataFrame:
@@ -307,7 +301,7 @@ def _best_first(frame: pl.DataFrame, rank_by: str | None) -> pl.DataFrame:
 def allocate(sizes: dict[str, int], n: int) -> dict[str, int]:
     """n picks over groups: one per group first (while n allows), then in proportion to size (largest deficit)."""
     total = sum(sizes.values())
-    order = _source_order(list(sizes))
+    order = S.by_tier(sizes)
     k = {s: 0 for s in order}
     if n >= total:
         return dict(sizes)
@@ -359,13 +353,13 @@ def training_columns(metrics: dict[str, np.ndarray]) -> list[str]:
     return [k for k, v in metrics.items() if k not in ("step", ELAPSED) and np.isfinite(v).all()]
 
 
-def run_markdown(run_dir: Path, run_info: dict[str, Any], evaluation: dict[str, Any] | None,
+def run_markdown(run_dir: Path, run_info: RunRecord, evaluation: dict[str, Any] | None,
                  metrics: dict[str, np.ndarray]) -> str:
     from dtdata.viz.log import fmt
 
-    data = run_info.get("data", {})
-    lines = [f"## run {run_info.get('name', run_dir.name)}", "", "| | |", "|---|---|",
-             f"| model | {fmt(run_info.get('model'))} |", f"| task | {fmt(data.get('task'))} |",
+    data = run_info.data
+    lines = [f"## run {run_info.name or run_dir.name}", "", "| | |", "|---|---|",
+             f"| model | {fmt(run_info.model)} |", f"| task | {fmt(data.get('task'))} |",
              f"| reward | {fmt(data.get('reward'))} |", f"| gradient steps | {len(metrics['step'])} |"]
     if ELAPSED in metrics and len(metrics[ELAPSED]):
         lines.append(f"| training time | {fmt(float(np.nanmax(metrics[ELAPSED])))} s |")
@@ -385,9 +379,3 @@ def run_markdown(run_dir: Path, run_info: dict[str, Any], evaluation: dict[str, 
               f"| horizon | {fmt(evaluation.get('horizon'))} |"]
     return "\n".join(lines) + "\n"
 
-
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(f"cannot read ({exc})", file=path) from None

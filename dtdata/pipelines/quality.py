@@ -15,12 +15,10 @@ import pyarrow as pa
 from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
+from dtdata.io.manifest import TaskMeta
 from dtdata.io.store import Store, Transaction
 
 log = logging.getLogger(__name__)
-
-#: manifest key (per task): reward -> the reward's parameters when its quality columns were computed
-QUALITY_KEY = "quality"
 
 
 @dataclass(frozen=True)
@@ -102,7 +100,7 @@ def run(config: QualityConfig) -> QualityResult:
 
 def rewards_to_compute(store: Store, task: str, asked: tuple[str, ...]) -> list[str]:
     """The rewards to rank a task by; each must be relabelled (or be `recorded` with a recorded reward column)."""
-    relabelled = list(store.task(task)["rewards"])
+    relabelled = list(store.meta(task).rewards)
     if not asked or asked == ("all",):
         if not relabelled:
             raise StoreError(
@@ -113,7 +111,7 @@ def rewards_to_compute(store: Store, task: str, asked: tuple[str, ...]) -> list[
         return relabelled
     for reward in asked:
         if reward == Q.RECORDED:
-            if S.REWARD not in store.task(task)["columns"]:
+            if not store.meta(task).has_column(S.REWARD):
                 raise StoreError(f"task {task!r} has no recorded reward column", file=store.path, field=S.REWARD)
         elif reward not in relabelled:
             have = ", ".join(relabelled) or "none"
@@ -130,15 +128,15 @@ def compute_task(store: Store, task: str, rewards: list[str]) -> pl.DataFrame:
 
     Reads only `episode`, `step`, the reward columns and `success`, one row group at a time.
     """
-    success = bool(store.task(task)["rewards"])  # relabelling writes the `success` column
+    success = bool(store.meta(task).rewards)  # relabelling writes the `success` column
     cols = [S.EPISODE, S.STEP, *(Q.steps_reward_column(r) for r in rewards)] + ([S.SUCCESS] if success else [])
     parts: list[pl.DataFrame] = []
-    for entry in store.files(task):
+    for entry in store.meta(task).files():
         try:
-            for group in store.iter_part_row_groups(entry["part"], cols):
+            for group in store.iter_part_row_groups(entry.part, cols):
                 parts.append(Q.episode_stats(pl.from_arrow(group), rewards, success=success))
         except (KeyError, pa.ArrowInvalid) as exc:
-            raise StoreError(f"cannot read {', '.join(cols)} ({exc})", file=store.path / entry["part"]) from None
+            raise StoreError(f"cannot read {', '.join(cols)} ({exc})", file=store.path / entry.part) from None
     stats = Q.combine_stats(parts, rewards, success=success)
     # quality columns a previous run wrote are replaced, not joined twice
     stale = [S.SUCCESS, Q.SUCCESS_STEP, *(c for r in rewards for c in (S.return_column(r), S.percentile_column(r)))]
@@ -165,27 +163,18 @@ def quality_columns(rewards: list[str], *, success: bool) -> list[str]:
 
 def write_task(txn: Transaction, task: str, frame: pl.DataFrame, rewards: list[str]) -> None:
     """Stage a task's quality columns and record which reward parameters they were computed with."""
-    tm = txn.manifest["tasks"][task]
-    txn.reads(task, columns=[Q.LENGTH], files=[f["part"] for f in tm["files"]])
+    txn.reads(task, columns=[Q.LENGTH], files=[f.part for f in txn.meta(task).files()])
     cols = quality_columns(rewards, success=S.SUCCESS in frame.columns)
     types = {S.EPISODE: pa.int64(), S.SUCCESS: pa.bool_(), Q.SUCCESS_STEP: pa.int64()}
     schema = pa.schema([(c, types.get(c, pa.float64())) for c in [S.EPISODE, *cols]])
     txn.set_episode_columns(task, frame.select(schema.names).to_arrow().cast(schema))
-    record = tm.setdefault(QUALITY_KEY, {})
-    for reward in rewards:
-        record[reward] = reward_parameters(tm, reward)
+    txn.record_quality(task, rewards)
     log.info("quality of %s: %d episodes by %s", task, frame.height, ", ".join(rewards))
 
 
-def reward_parameters(tm: dict[str, Any], reward: str) -> dict[str, Any]:
-    return {"column": S.REWARD} if reward == Q.RECORDED else dict(tm["rewards"].get(reward, {}))
-
-
-def is_current(tm: dict[str, Any], episode_columns: list[str], reward: str) -> bool:
+def is_current(meta: TaskMeta, episode_columns: list[str], reward: str) -> bool:
     """Whether a task's `return.<reward>` exists and was computed with the reward's current parameters."""
-    if S.return_column(reward) not in episode_columns:
-        return False
-    return tm.get(QUALITY_KEY, {}).get(reward) == reward_parameters(tm, reward)
+    return S.return_column(reward) in episode_columns and meta.quality_is_current(reward)
 
 
 def _ranking(frame: pl.DataFrame, task: str, reward: str) -> RewardRanking:

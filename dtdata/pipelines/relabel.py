@@ -22,10 +22,11 @@ from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.engines import ENGINES
 from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError
+from dtdata.io.manifest import FileEntry
 from dtdata.io.shards import ShardSet
 from dtdata.io.store import Store, Transaction, column_to_numpy, episode_runs
-from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
 from dtdata.progress import Progress
+from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
 
 log = logging.getLogger(__name__)
 
@@ -126,21 +127,21 @@ class Shard:
 
 def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConfig,
                   progress: Progress | None) -> tuple[TaskSummary, ShardSet | None]:
-    tm = store.task(task)
-    src_kwargs = next(iter(tm["sources"].values()))["env_args"].get("env_kwargs", {})
+    meta = store.meta(task)
+    src_kwargs = meta.env_args().get("env_kwargs", {})
     defs = {name: R.definition(name, config.params, src_kwargs) for name in config.rewards}
     have_cols = set(store.steps_schema(task).names)
-    if all(tm["rewards"].get(n) == d and S.reward_column(n) in have_cols for n, d in defs.items()):
+    if all(meta.reward(n) == d and S.reward_column(n) in have_cols for n, d in defs.items()):
         return TaskSummary(task, list(defs), up_to_date=True), None
     eps = store.episodes(task, ["episode", "source_file", "demo", "length", "model_sha256"])  # read once
-    txn.reads(task, files=[f["part"] for f in store.files(task)])
+    txn.reads(task, files=[f.part for f in meta.files()])
     _check_inputs(store, task, eps)
     t0 = time.perf_counter()
     signals = R.signals_needed(list(defs), config.params)
     names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
     shards = ShardSet(store.path, "relabel", _shard_key(store, task, defs, signals, config))
     resumed = shards.count()
-    plans = [(entry, _plan_shards(store, entry, config.shard_episodes)) for entry in store.files(task)]
+    plans = [(entry, _plan_shards(store, entry, config.shard_episodes)) for entry in meta.files()]
     todo = [(entry, sh) for entry, plan in plans for sh in plan if not shards.done(sh.id)]
     done = eps.height - sum(len(sh.episodes) for _, sh in todo)
     # one map over every file: the workers and their envs are built once per task, not once per file
@@ -152,19 +153,19 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
         # build each env once here: workers forked from this process start with it (~3 s saved per worker)
         from dtdata.sim.replay import prewarm
 
-        for entry in {e["source"]: e for e, _ in todo}.values():
+        for entry in {e.source: e for e, _ in todo}.values():
             try:
-                prewarm(task, tm["sources"][entry["source"]]["env_args"], signals, config.fidelity)
+                prewarm(task, meta.env_args(entry.source), signals, config.fidelity)
             except DtdataError as exc:
-                raise SimulationError(exc.message, file=entry["name"], field=exc.field) from exc
+                raise SimulationError(exc.message, file=entry.name, field=exc.field) from exc
     shas = dict(eps.select("episode", "model_sha256").iter_rows())
     results = _replay_all(store, task, todo, signals, config, engine, shas)
     for entry, sh in todo:
         try:
             batch = [next(results) for _ in sh.episodes]
         except DtdataError as exc:
-            file, demo = names.get(exc.episode, (entry["name"], None)) if isinstance(exc.episode, int) \
-                else (entry["name"], None)
+            file, demo = names.get(exc.episode, (entry.name, None)) if isinstance(exc.episode, int) \
+                else (entry.name, None)
             raise SimulationError(exc.message, file=file, episode=demo, field=exc.field) from exc
         shards.write(sh.id, *_shard_result(batch, defs, config.params))
         done += len(sh.episodes)
@@ -175,35 +176,31 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
         tables = [shards.read(sh.id) for sh in plan]
         fidelity_rows += [row for _, meta in tables for row in meta["fidelity"]]
         merged = pa.concat_tables([t for t, _ in tables])
-        txn.set_step_columns(entry["part"], {c: merged[c] for c in merged.column_names})
+        txn.set_step_columns(entry.part, {c: merged[c] for c in merged.column_names})
     summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names, resumed)
     txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
     # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
-    stale = [c for c in pq.read_schema(store.task_dir(task) / S.EPISODES_FILE).names
-             if c.startswith(("return.", "percentile.")) or c in ("success", "success_step")]
-    txn.drop_episode_columns(task, stale)
-    tm_new = txn.manifest["tasks"][task]
-    tm_new.pop("quality", None)
-    tm_new["rewards"].update(defs)
-    tm_new["replay"] = _provenance(signals)
+    txn.invalidate_quality(task)
+    txn.set_rewards(task, defs)
+    txn.set_replay(task, _provenance(signals))
     return summary, shards
 
 
 def _shard_key(store: Store, task: str, defs: dict, signals: frozenset[str], config: RelabelConfig) -> dict:
     """Everything a shard's contents depend on: change any of it and old shards are not reused."""
-    files = [(f["name"], f["part"], f["episodes"], f["steps"]) for f in store.files(task)]
+    files = [(f.name, f.part, f.episodes, f.steps) for f in store.meta(task).files()]
     return {"task": task, "defs": defs, "params": [config.params.horizon, config.params.base],
             "signals": sorted(signals), "fidelity": config.fidelity, "files": files,
-            "shard_episodes": config.shard_episodes, "converted_at": store.manifest["provenance"].get("converted_at")}
+            "shard_episodes": config.shard_episodes, "converted_at": store.converted_at}
 
 
-def _plan_shards(store: Store, entry: dict[str, Any], size: int) -> list[Shard]:
+def _plan_shards(store: Store, entry: FileEntry, size: int) -> list[Shard]:
     out = []
-    for rg, group in enumerate(store.iter_part_row_groups(entry["part"], [S.EPISODE])):
+    for rg, group in enumerate(store.iter_part_row_groups(entry.part, [S.EPISODE])):
         ids = group[S.EPISODE].to_numpy()
         order = [int(ids[lo]) for lo, _ in episode_runs(ids)]
         for k in range(0, len(order), size):
-            out.append(Shard(f"{Path(entry['part']).stem}-{entry['source']}-{rg}-{k // size}", entry["part"], rg,
+            out.append(Shard(f"{Path(entry.part).stem}-{entry.source}-{rg}-{k // size}", entry.part, rg,
                              tuple(order[k : k + size])))
     return out
 
@@ -217,10 +214,10 @@ def _shard_result(results: list[EpisodeSignals], defs: dict, params: R.RewardPar
 
 def _check_inputs(store: Store, task: str, eps) -> None:
     specs = store.column_specs(task)
-    for entry in store.files(task):
+    for entry in store.meta(task).files():
         for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
-            if col not in specs or col not in pq.read_schema(store.resolve(entry["part"])).names:
-                raise InputError("missing dataset: relabelling replays recorded states", file=entry["name"], field=ds)
+            if col not in specs or col not in pq.read_schema(store.resolve(entry.part)).names:
+                raise InputError("missing dataset: relabelling replays recorded states", file=entry.name, field=ds)
     missing = eps.filter(eps["model_sha256"].is_null())
     if missing.height:
         row = missing.row(0, named=True)
@@ -259,12 +256,12 @@ def _read_group(store: Store, sh: Shard, specs: dict[str, S.ColumnSpec]) -> tupl
     return {c: column_to_numpy(group[c], specs[c].shape) for c in cols}, group[S.EPISODE].to_numpy()
 
 
-def _replay_all(store: Store, task: str, todo: list[tuple[dict[str, Any], Shard]], signals: frozenset[str],
+def _replay_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], signals: frozenset[str],
                 config: RelabelConfig, engine: Any, shas: dict[int, str]) -> Iterator[EpisodeSignals]:
     from dtdata.sim.replay import replay_in_worker
 
-    sources = store.task(task)["sources"]
-    env_of = {sh.id: sources[entry["source"]]["env_args"] for entry, sh in todo}
+    meta = store.meta(task)
+    env_of = {sh.id: meta.env_args(entry.source) for entry, sh in todo}
     inputs = _shard_inputs(store, task, [sh for _, sh in todo], shas)
     items = ((env_of[sh.id], ep) for sh, ep in inputs)
     yield from engine.map(replay_in_worker, items, args=(task, signals, config.fidelity))

@@ -15,6 +15,7 @@ import pyarrow as pa
 from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
+from dtdata.io.manifest import SelectionRecord, TaskMeta, selection_stale_reason
 from dtdata.io.store import Store, Transaction
 from dtdata.pipelines import quality as quality_pipeline
 
@@ -114,28 +115,27 @@ def _select_task(store: Store, txn: Transaction, task: str, name: str, definitio
     # what the choice was made from: the returns ranked by (or every column, for --where)
     txn.reads(task, columns=["*"] if config.where else [S.return_column(config.reward), Q.SOURCE])
     _write_filter_key(txn, task, episodes, chosen[S.EPISODE], name)
-    record = {
-        "definition": definition, "episodes": chosen.height, "steps": int(chosen[Q.LENGTH].sum()),
-        "reward": config.reward if config.top is not None else None, "top": config.top,
-        "by": config.by if config.top is not None else None, "where": config.where,
-        "sources": list(config.sources) if config.sources is not None else None, "masks": list(config.masks),
-        "candidates": candidates.height, "candidate_steps": int(candidates[Q.LENGTH].sum()),
-        "basis": basis(txn.manifest["tasks"][task], config.reward if config.top is not None else None,
-                       config.where is not None),
-    }
-    txn.manifest["tasks"][task].setdefault("selections", {})[name] = record
+    ranked_by = config.reward if config.top is not None else None
+    record = SelectionRecord(
+        definition=definition, episodes=chosen.height, steps=int(chosen[Q.LENGTH].sum()), reward=ranked_by,
+        top=config.top, by=config.by if config.top is not None else None, where=config.where,
+        sources=config.sources, masks=config.masks, candidates=candidates.height,
+        candidate_steps=int(candidates[Q.LENGTH].sum()),
+        basis=txn.selection_basis(task, ranked_by, config.where is not None),
+    )
+    txn.record_selection(task, name, record)
     log.info("selection %s of %s: %d of %d episodes", name, task, chosen.height, candidates.height)
     ret = S.return_column(config.reward)
     lo, hi = (chosen[ret].min(), chosen[ret].max()) if config.top is not None else (None, None)
     counts = dict(chosen.group_by(Q.SOURCE).len().sort(Q.SOURCE).iter_rows())
-    return TaskSelection(task, candidates.height, record["candidate_steps"], chosen.height, record["steps"],
-                         {s: counts[s] for s in sorted(counts, key=_tier)}, lo, hi)
+    return TaskSelection(task, candidates.height, record.candidate_steps or 0, chosen.height, record.steps,
+                         {s: counts[s] for s in S.by_tier(counts)}, lo, hi)
 
 
 def _episodes_ranked_by(store: Store, txn: Transaction, task: str, config: SelectConfig) -> pl.DataFrame:
     """The task's episodes, with current `return.<reward>` columns (computed and written here if missing)."""
     episodes = store.episodes(task)
-    if config.top is None or quality_pipeline.is_current(store.task(task), episodes.columns, config.reward):
+    if config.top is None or quality_pipeline.is_current(store.meta(task), episodes.columns, config.reward):
         return episodes
     rewards = quality_pipeline.rewards_to_compute(store, task, (config.reward,))
     log.info("computing quality of %s by %s first", task, config.reward)
@@ -144,38 +144,23 @@ def _episodes_ranked_by(store: Store, txn: Transaction, task: str, config: Selec
     return frame
 
 
-def basis(tm: dict[str, Any], reward: str | None, where: bool) -> dict[str, Any]:
-    """What a selection was made from: the task's episodes and the quality it ranked or filtered by."""
-    quality = tm.get(quality_pipeline.QUALITY_KEY, {})
-    return {"rows": tm.get("rows"), "quality": quality if where else quality.get(reward) if reward else None}
-
-
-def stale_reason(tm: dict[str, Any], name: str) -> str | None:
+def stale_reason(meta: TaskMeta, name: str) -> str | None:
     """Why a named selection no longer matches the task (None: it does, or it predates this record)."""
-    record = tm.get("selections", {}).get(name)
-    if record is None or "basis" not in record:
-        return None
-    now = basis(tm, record.get("reward"), record.get("where") is not None)
-    if now["rows"] != record["basis"]["rows"]:
-        return "the task's episodes changed since it was made (a file was converted)"
-    if now["quality"] != record["basis"]["quality"]:
-        return "the returns it was made from were recomputed since (relabel or quality)"
-    return None
+    return selection_stale_reason(meta, name)
 
 
-def config_of(store: Path, name: str, record: dict[str, Any], task: str) -> SelectConfig:
+def config_of(store: Path, name: str, record: SelectionRecord, task: str) -> SelectConfig:
     """The select run that made a recorded selection (to make it again)."""
-    return SelectConfig(store, top=record.get("top"), by=record.get("by") or "trajectories",
-                        reward=record.get("reward") or "semi-sparse", name=name, where=record.get("where"),
-                        sources=tuple(record["sources"]) if record.get("sources") else None,
-                        masks=tuple(record.get("masks") or ()), task=task)
+    return SelectConfig(store, top=record.top, by=record.by or "trajectories",
+                        reward=record.reward or "semi-sparse", name=name, where=record.where,
+                        sources=record.sources or None, masks=record.masks, task=task)
 
 
 def _check_name(store: Store, task: str, name: str) -> None:
     """A selection must not shadow a robomimic mask of a converted file (export writes those back)."""
-    for entry in store.files(task):
-        if name in entry.get("masks", {}):
-            raise ConfigError(f"--name {name!r} is a robomimic mask of {entry['name']}; choose another name")
+    for entry in store.meta(task).files():
+        if name in entry.masks:
+            raise ConfigError(f"--name {name!r} is a robomimic mask of {entry.name}; choose another name")
 
 
 def _check_masks(episodes: pl.DataFrame, masks: tuple[str, ...], path: Path) -> None:
@@ -218,7 +203,3 @@ def describe(config: SelectConfig) -> str:
     unit = "trajectories" if config.by == "trajectories" else "steps (whole episodes)"
     head = f"top {pct}% of {unit} by return.{config.reward.replace('-', '_')}, ties by episode id"
     return head + (f", among episodes {filters}" if filters else "")
-
-
-def _tier(source: str) -> int:
-    return -Q.TIER.get(source, 0)

@@ -15,135 +15,35 @@ from __future__ import annotations
 import contextlib
 import logging
 import shutil
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from dtdata import quality as Q
-from dtdata import rewards as R
 from dtdata import schemas as S
-from dtdata.errors import ConfigError, InputError
-from dtdata.io.store import Store, write_json_atomic
-from dtdata.pipelines._data import DEFAULT_OBS_KEYS, DataSpec, TrainingData, horizon_for
-from dtdata.pipelines.evaluate import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE, EvaluateResult
+from dtdata.errors import ConfigError
+from dtdata.io.atomic import atomic_path, write_table_atomic
+from dtdata.io.runs import (
+    CHECKPOINT,
+    EVAL_FILE,
+    METRICS,
+    ROLLOUTS_DIR,
+    RUN_FILE,
+    RUN_FILES,
+    STORE_DIR,
+    RunRecord,
+)
+from dtdata.io.store import Store
+from dtdata.pipelines import stages as ST
+from dtdata.pipelines.evaluate import EvaluateResult
+from dtdata.pipelines.stages import StageLog, StageSummary, require_inputs
+from dtdata.pipelines.train_config import TrainPipelineConfig
+from dtdata.pipelines.training_data import DataSpec, TrainingData
 from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT = "checkpoint.pt"
-METRICS = "metrics.parquet"
-STORE_DIR = "store"
-
-
-@dataclass(frozen=True)
-class TrainPipelineConfig:
-    inputs: tuple[Path, ...]  # one store folder, or robomimic HDF5 files
-    out: Path  # the run folder
-    model: str = "dt"  # a key of dtdata.learn.baselines.MODELS
-    context: int | None = None  # None: the model's default (DT 20, BC 1)
-    head: str = "gmm"
-    tokens: str = "stacked"
-    size: str = "small"
-    dropout: float = 0.1
-    reward: str = "semi-sparse"
-    select: str | None = None  # a selection or filter key to train on (%BC)
-    top: float | None = None  # make a top-X selection first (a fraction in (0, 1]) and train on it
-    top_by: str = "trajectories"
-    sources: tuple[str, ...] | None = None
-    task: str | None = None
-    store: Path | None = None  # where HDF5 inputs are converted to; None: RUN_DIR/store
-    obs_keys: tuple[str, ...] = DEFAULT_OBS_KEYS
-    steps: int = 3000
-    batch_size: int = 64
-    # above the DT reference's 1e-4 (tuned for 100k steps): measured best for runs of a few thousand steps
-    lr: float = 5e-4
-    warmup_steps: int = 100
-    seed: int = 0
-    device: str = "auto"
-    rtg_scale: float | None = None  # None: 1 / the largest absolute training return
-    eval_episodes: int = 50  # 0: do not evaluate
-    eval_horizon: int | None = None
-    workers: int = 1
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "inputs", tuple(Path(p) for p in self.inputs))
-        object.__setattr__(self, "out", Path(self.out))
-        if not self.inputs:
-            raise ConfigError("give a store folder or robomimic HDF5 files to train on")
-        if len(self.inputs) > 1 and any(p.is_dir() for p in self.inputs):
-            raise ConfigError("give one store folder, or HDF5 files, not both")
-        R.get(self.reward)
-        if self.select is not None and self.top is not None:
-            raise ConfigError("--select and --top both choose the episodes; give one")
-        if self.top is not None and not 0 < self.top <= 1:
-            raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
-        if self.top_by not in Q.TOP_BY:
-            raise ConfigError(f"--by must be one of {', '.join(Q.TOP_BY)}, got {self.top_by!r}")
-        if self.sources is not None and not self.sources:
-            raise ConfigError("--sources is empty")
-        if not self.obs_keys:
-            raise ConfigError("--obs-keys is empty")
-        for name in ("eval_episodes",):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
-                raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 0, got {getattr(self, name)!r}")
-        if not isinstance(self.workers, int) or self.workers < 1:
-            raise ConfigError(f"--workers must be an integer >= 1, got {self.workers!r}")
-        if self.eval_horizon is not None and self.eval_horizon < 1:
-            raise ConfigError(f"--horizon must be >= 1, got {self.eval_horizon}")
-        if self.rtg_scale is not None and not self.rtg_scale > 0:
-            raise ConfigError(f"rtg_scale must be > 0, got {self.rtg_scale}")
-        self.model_config(state_dim=1, act_dim=1)
-        self.train_config()
-
-    def model_config(self, state_dim: int, act_dim: int) -> Any:
-        from dtdata.learn.baselines import MODELS, ModelOptions, build_model_config
-
-        if self.model not in MODELS:
-            raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
-        try:
-            options = ModelOptions(self.context, self.head, self.tokens, self.size, self.dropout)
-            return build_model_config(self.model, state_dim, act_dim, options)
-        except ValueError as exc:
-            raise _usage_error(exc) from None
-
-    def train_config(self) -> Any:
-        from dtdata.learn.trainer import TrainConfig
-
-        try:
-            return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr,
-                               warmup_steps=self.warmup_steps, seed=self.seed, device=self.device,
-                               log_every=max(1, min(100, self.steps // 50)))
-        except ValueError as exc:
-            raise _usage_error(exc) from None
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d.update(inputs=[str(p) for p in self.inputs], out=str(self.out),
-                 store=None if self.store is None else str(self.store))
-        return d
-
-
-#: learn-side option names (their ValueErrors start with one) -> the CLI option
-_OPTIONS = {"context": "context", "head": "head", "tokens": "tokens", "size": "size", "dropout": "dropout",
-            "steps": "steps", "batch_size": "batch-size", "lr": "lr", "warmup_steps": "warmup-steps",
-            "device": "device"}
-
-
-def _usage_error(exc: ValueError) -> ConfigError:
-    message = str(exc)
-    option = _OPTIONS.get(message.split(" ", 1)[0])
-    return ConfigError(f"--{option}: {message}" if option else message)
-
-
-@dataclass(frozen=True)
-class StageSummary:
-    stage: str
-    status: str  # "done" or "reused"
-    seconds: float
-    detail: str = ""
+__all__ = ["CHECKPOINT", "METRICS", "STORE_DIR", "TrainPipelineConfig", "TrainPipelineResult", "require_inputs",
+           "run"]
 
 
 @dataclass(frozen=True)
@@ -164,27 +64,13 @@ class TrainPipelineResult:
         }
 
 
-@dataclass
-class _Stages:
-    done: list[StageSummary] = field(default_factory=list)
-
-    @contextmanager
-    def stage(self, name: str) -> Iterator[dict[str, str]]:
-        """Times a stage; the body sets note["status"] to "reused" when it had nothing to do."""
-        note = {"status": "done", "detail": ""}
-        t0 = time.perf_counter()
-        yield note
-        self.done.append(StageSummary(name, note["status"], time.perf_counter() - t0, note["detail"]))
-        log.info("stage %s: %s %s", name, note["status"], note["detail"])
-
-
 def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainPipelineResult:
     from dtdata.learn import distributed
     from dtdata.learn.trainer import resolve_device
 
     world = distributed.world_from_env()
     device = distributed.rank_device(resolve_device(config.device), world)
-    stages = _Stages()
+    stages = StageLog()
     run_dir = _check_run_dir(config.out)
     # Under torchrun only rank 0 prepares the store: the others join the process group first, which waits for
     # rank 0 to join after its stages, and then find every stage done (each is reused, not redone).
@@ -203,7 +89,7 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
     train_info = {"steps": trained.steps, "final_loss": trained.final_loss, "elapsed_s": trained.elapsed_s,
                   "device": trained.device, "n_params": trained.n_params, "target_return": trained.target_return}
     resolved.update(store=str(store.path), task=task, selection=select,
-                    eval_horizon=config.eval_horizon or horizon_for(data.sources))
+                    eval_horizon=config.eval_horizon or S.horizon_for(data.sources))
     _write_run(run_dir, config, resolved, data, train_info, stages)
     evaluation = None
     if config.eval_episodes > 0:
@@ -214,16 +100,15 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
     return TrainPipelineResult(run_dir, store.path, stages.done, data.summary(), train_info, evaluation, select)
 
 
-def _prepare(config: TrainPipelineConfig, stages: _Stages, progress: Progress | None):
+def _prepare(config: TrainPipelineConfig, stages: StageLog,
+             progress: Progress | None) -> tuple[Store, str, str | None, tuple[str, ...] | None]:
     """convert -> relabel -> quality -> select, each reused when already done."""
-    from dtdata.pipelines import _stages
-
-    store_path, files = _stages.store_stage(config, stages, progress)
+    store_path, files = ST.store_stage(config, stages, progress)
     store = Store.open(store_path)
     task = config.task or store.only_task()
-    store = _stages.relabel_stage(config, store, task, stages, progress)
-    store = _stages.quality_stage(config, store, task, stages)
-    select, store = _stages.select_stage(config, store, task, stages)
+    store = ST.relabel_stage(config, store, task, stages, progress)
+    store = ST.quality_stage(config, store, task, stages)
+    select, store = ST.select_stage(config, store, task, stages)
     return store, task, select, files
 
 
@@ -233,9 +118,8 @@ def _check_run_dir(out: Path) -> Path:
         raise ConfigError(f"--out {out} exists and is not a folder")
     if out.is_dir() and (out / S.MANIFEST).exists():
         raise ConfigError(f"--out {out} is a dtdata store; give a run folder")
-    known = {RUN_FILE, CHECKPOINT, METRICS, EVAL_FILE, ROLLOUTS_DIR, STORE_DIR}
     if out.is_dir() and not (out / RUN_FILE).exists():
-        strangers = [p.name for p in out.iterdir() if p.name not in known and not p.name.startswith(".")]
+        strangers = [p.name for p in out.iterdir() if p.name not in RUN_FILES and not p.name.startswith(".")]
         if strangers:
             raise ConfigError(f"--out {out} is not empty and not a run folder (it holds {strangers[0]})")
     return out
@@ -243,11 +127,11 @@ def _check_run_dir(out: Path) -> Path:
 
 def _load(config: TrainPipelineConfig, store: Store, task: str, select: str | None,
           files: tuple[str, ...] | None) -> TrainingData:
-    from dtdata.pipelines import _data
+    from dtdata.pipelines import training_data
 
     spec = DataSpec(reward=config.reward, obs_keys=config.obs_keys, task=task, sources=config.sources,
                     select=select, source_files=files)
-    return _data.load(store, spec)
+    return training_data.load(store, spec)
 
 
 def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,
@@ -288,35 +172,23 @@ def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,
 
 def _annotate_checkpoint(path: Path, data: TrainingData) -> None:
     """Add what feeding the policy needs besides its own metadata: the obs keys, the reward, the env."""
-    import os
-
     import torch
 
     payload = torch.load(path, map_location="cpu", weights_only=True)
     payload["data"] = {"task": data.task, "obs_keys": list(data.obs_keys), "reward": data.reward,
                        "reward_definition": data.reward_definition, "sources": data.sources}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
 
 
 def _write_run(run_dir: Path, config: TrainPipelineConfig, resolved: dict[str, Any], data: TrainingData,
-               train_info: dict[str, Any], stages: _Stages) -> None:
+               train_info: dict[str, Any], stages: StageLog) -> None:
     import dtdata
 
-    write_json_atomic(run_dir / RUN_FILE, {
-        "name": run_dir.name,
-        "model": config.model,
-        "checkpoint": CHECKPOINT,
-        "metrics": METRICS,
-        "config": config.to_dict(),
-        "resolved": resolved,
-        "data": data.summary(),
-        "env_args": data.env_args,
-        "train": train_info,
-        "stages": [asdict(s) for s in stages.done],
-        "dtdata": dtdata.__version__,
-    })
+    RunRecord(name=run_dir.name, model=config.model, config=config.to_dict(), resolved=resolved,
+              data=data.summary(), env_args=data.env_args, train=train_info,
+              stages=[asdict(s) for s in stages.done], checkpoint=CHECKPOINT, metrics=METRICS,
+              dtdata=dtdata.__version__).write(run_dir)
 
 
 def _evaluate(config: TrainPipelineConfig, run_dir: Path, progress: Progress | None) -> EvaluateResult:
@@ -333,8 +205,6 @@ def _add_eval_metrics(path: Path, result: EvaluateResult) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from dtdata.io.store import write_table_atomic
-
     table = pq.read_table(path)
     n = table.num_rows
     values = {"eval.success_rate": result.success_rate, "eval.success_ci95_low": result.success_ci95[0],
@@ -345,12 +215,3 @@ def _add_eval_metrics(path: Path, result: EvaluateResult) -> None:
         table = table.drop_columns([name]) if name in table.column_names else table
         table = table.append_column(name, column)
     write_table_atomic(table, path)
-
-
-def require_inputs(config: TrainPipelineConfig) -> None:
-    """Every input exists: a store folder, or robomimic files."""
-    for p in config.inputs:
-        if not p.exists():
-            raise InputError("no such file or folder", file=p)
-        if p.is_file() and p.suffix.lower() not in (".hdf5", ".h5"):
-            raise InputError("is neither a dtdata store folder nor a robomimic .hdf5 file", file=p)

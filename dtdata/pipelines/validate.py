@@ -11,10 +11,8 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import DtdataError, InputError
 from dtdata.io import robomimic as rm
+from dtdata.io.manifest import FileEntry
 from dtdata.io.store import Store
-
-#: robomimic's split and quality masks; others are allowed but reported as unusual only when malformed
-KNOWN_MASK_PREFIXES = ("train", "valid", "20_percent", "50_percent", "better", "okay", "worse")
 
 
 @dataclass(frozen=True)
@@ -109,10 +107,10 @@ def _validate_store(path: Path) -> ValidateResult:
             problems.append(Problem(str(ep_path), None, "episode", "episode ids are not unique"))
         lengths = dict(zip(eps["episode"].to_list(), eps["length"].to_list(), strict=True))
         schema = store.steps_schema(task)
-        for entry in store.files(task):
-            part = store.path / entry["part"]
+        for entry in store.meta(task).files():
+            part = store.path / entry.part
             if not part.exists():
-                problems.append(Problem(str(part), None, None, f"missing steps part of {entry['name']}"))
+                problems.append(Problem(str(part), None, None, f"missing steps part of {entry.name}"))
                 continue
             pf = pq.ParquetFile(part)
             for name in schema.names:
@@ -131,14 +129,14 @@ def _validate_store(path: Path) -> ValidateResult:
     return ValidateResult(path, "store", n_eps, problems)
 
 
-def _frames_problems(store: Store, entry: dict, keys) -> list[Problem]:
+def _frames_problems(store: Store, entry: FileEntry, keys) -> list[Problem]:
     """A file's frames part must exist and hold the same rows as its steps part, in the same order."""
-    if not entry.get("frames"):
+    if not entry.frames_part:
         return []
-    path = store.path / entry["frames"]["part"]
+    path = store.path / entry.frames_part
     if not path.exists():
-        return [Problem(str(path), None, None, f"missing frames part of {entry['name']}")]
-    missing = [c for c in entry["frames"]["columns"] if c not in pq.read_schema(path).names]
+        return [Problem(str(path), None, None, f"missing frames part of {entry.name}")]
+    missing = [c for c in entry.frames_columns if c not in pq.read_schema(path).names]
     if missing:
         return [Problem(str(path), None, missing[0], "column missing from the frames part")]
     frames = pq.read_table(path, columns=[S.EPISODE, S.STEP])

@@ -420,10 +420,15 @@ def observe_fidelity(env: Any, plan: tuple[str, list[str], list[str], list[str]]
     return out
 
 
+def check_success(env: Any) -> bool:
+    """The task's success check on the current (forwarded) state (robosuite's `_check_success`)."""
+    return bool(env._check_success())
+
+
 def read_signals(env: Any, *, dense: bool = True) -> tuple[bool, float | None]:
     """Success and robosuite's shaped reward of the current, forwarded state: the signals every reward is
     built from, read the same way by relabelling and by evaluation (never step()'s substep-stale reward)."""
-    success = bool(env._check_success())
+    success = check_success(env)
     if not dense:
         return success, None
     shaping = env.reward_shaping

@@ -29,8 +29,8 @@ import numpy as np
 from dtdata import schemas as S
 from dtdata.errors import StoreError
 from dtdata.io.store import Store
-from dtdata.viz import episodes as V
 from dtdata.progress import Progress
+from dtdata.viz import episodes as V
 
 log = logging.getLogger(__name__)
 

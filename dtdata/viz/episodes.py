@@ -95,8 +95,8 @@ def meta_path(key: str) -> str:
 
 def reward_kinds(store: Store, task: str) -> list[str]:
     """`recorded` if the steps hold a recorded reward, then every relabelled reward, in manifest order."""
-    kinds = [RECORDED] if S.REWARD in store.task(task)["columns"] else []
-    return kinds + list(store.task(task)["rewards"])
+    meta = store.meta(task)
+    return ([RECORDED] if meta.has_column(S.REWARD) else []) + list(meta.rewards)
 
 
 def reward_column(kind: str) -> str:

@@ -17,8 +17,8 @@ import numpy as np
 from dtdata import schemas as S
 from dtdata.errors import SimulationError, StoreError
 from dtdata.io.store import Store
-from dtdata.viz import episodes as V
 from dtdata.progress import Progress
+from dtdata.viz import episodes as V
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,7 @@ def _make_env(store: Store, task: str, source: str, size: int, camera: str) -> A
     from dtdata.sim import env as E
 
     try:
-        env_args = store.task(task)["sources"][source]["env_args"]
+        env_args = store.meta(task).env_args(source)
     except KeyError:
         raise StoreError(f"has no env_args for source {source!r}", file=store.path, field="env_args") from None
     try:

@@ -1,24 +1,67 @@
 """The data stages of the one-shot `dtdata train`: each decides whether its work is already done, and runs the
-pipeline of its verb (convert, relabel, quality, select) when it is not."""
+pipeline of its verb (convert, relabel, quality, select) when it is not.
+
+Imports: train_config (the config type) and the verbs' pipelines; pipelines/train.py imports this module,
+never the other way round. Each stage records itself in a `StageLog` (done or reused, how long, a detail).
+"""
 
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from dtdata import quality as Q
 from dtdata import schemas as S
+from dtdata.errors import ConfigError, DtdataError, InputError, StoreError
+from dtdata.io.runs import STORE_DIR
 from dtdata.io.store import Store
+from dtdata.pipelines.train_config import TrainPipelineConfig
+from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
 
-def store_stage(config: Any, stages: Any, progress: Any) -> tuple[Path, tuple[str, ...] | None]:
+@dataclass(frozen=True)
+class StageSummary:
+    stage: str
+    status: str  # "done" or "reused"
+    seconds: float
+    detail: str = ""
+
+
+@dataclass
+class StageLog:
+    """The stages run so far, in order."""
+
+    done: list[StageSummary] = field(default_factory=list)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[dict[str, str]]:
+        """Times a stage; the body sets note["status"] to "reused" when it had nothing to do."""
+        note = {"status": "done", "detail": ""}
+        t0 = time.perf_counter()
+        yield note
+        self.done.append(StageSummary(name, note["status"], time.perf_counter() - t0, note["detail"]))
+        log.info("stage %s: %s %s", name, note["status"], note["detail"])
+
+
+def require_inputs(config: TrainPipelineConfig) -> None:
+    """Every input exists: a store folder, or robomimic files."""
+    for p in config.inputs:
+        if not p.exists():
+            raise InputError("no such file or folder", file=p)
+        if p.is_file() and p.suffix.lower() not in (".hdf5", ".h5"):
+            raise InputError("is neither a dtdata store folder nor a robomimic .hdf5 file", file=p)
+
+
+def store_stage(config: TrainPipelineConfig, stages: StageLog,
+                progress: Progress | None) -> tuple[Path, tuple[str, ...] | None]:
     """The store to train from, converting the HDF5 inputs not yet in it; and the file names to train on."""
-    from dtdata.errors import ConfigError
     from dtdata.pipelines import convert
-    from dtdata.pipelines.train import STORE_DIR, require_inputs
 
     require_inputs(config)
     if config.inputs[0].is_dir():
@@ -29,7 +72,7 @@ def store_stage(config: Any, stages: Any, progress: Any) -> tuple[Path, tuple[st
         return config.inputs[0], None
     store_path = Path(config.store) if config.store is not None else config.out / STORE_DIR
     with stages.stage("convert") as note:  # convert itself skips the files the store holds unchanged (sha256)
-        result = convert.run(convert.ConvertConfig(tuple(config.inputs), store_path), _bar(progress))
+        result = convert.run(convert.ConvertConfig(tuple(config.inputs), store_path), progress)
         done = [f.file for f in result.files if not f.skipped]
         if done:
             note["detail"] = ", ".join(done)
@@ -38,48 +81,49 @@ def store_stage(config: Any, stages: Any, progress: Any) -> tuple[Path, tuple[st
     return store_path, tuple(p.name for p in config.inputs)
 
 
-def relabel_stage(config: Any, store: Store, task: str, stages: Any, progress: Any) -> Store:
+def relabel_stage(config: TrainPipelineConfig, store: Store, task: str, stages: StageLog,
+                  progress: Progress | None) -> Store:
     """Relabel when the training reward is missing: every reward if none is there yet, else only this one."""
     from dtdata import rewards as R
     from dtdata.pipelines import relabel
 
-    tm = store.task(task)
+    have = store.meta(task).rewards
     with stages.stage("relabel") as note:
-        if config.reward in tm["rewards"] and S.reward_column(config.reward) in store.steps_schema(task).names:
-            definition = tm["rewards"][config.reward]
+        if config.reward in have and S.reward_column(config.reward) in store.steps_schema(task).names:
+            definition = have[config.reward]
             params = ", ".join(f"{k} {definition[k]}" for k in ("horizon", "base") if k in definition)
             note.update(status="reused", detail=f"{config.reward} ({params})" if params else config.reward)
             return store
-        names = tuple(R.REWARDS) if not tm["rewards"] else (config.reward,)
+        names = tuple(R.REWARDS) if not have else (config.reward,)
         relabel.run(relabel.RelabelConfig(store.path, rewards=names, workers=config.workers, tasks=(task,)),
-                    _bar(progress))
+                    progress)
         note["detail"] = ", ".join(names)
     return Store.open(store.path)
 
 
-def quality_stage(config: Any, store: Store, task: str, stages: Any) -> Store:
+def quality_stage(config: TrainPipelineConfig, store: Store, task: str, stages: StageLog) -> Store:
     """Returns, success and percentiles of every relabelled reward whose columns are missing or stale."""
     from dtdata.pipelines import quality
 
-    tm = store.task(task)
+    meta = store.meta(task)
     columns = store.episodes(task).columns
     with stages.stage("quality") as note:
-        if quality.is_current(tm, columns, config.reward):
+        if quality.is_current(meta, columns, config.reward):
             note.update(status="reused", detail=f"{S.return_column(config.reward)} is current")
             return store
-        stale = tuple(r for r in tm["rewards"] if not quality.is_current(tm, columns, r))
+        stale = tuple(r for r in meta.rewards if not quality.is_current(meta, columns, r))
         quality.run(quality.QualityConfig(store.path, rewards=stale, task=task))
         note["detail"] = ", ".join(stale)
     return Store.open(store.path)
 
 
-def selection_name(config: Any) -> str:
+def selection_name(config: TrainPipelineConfig) -> str:
     """`top10`, `top10-steps`, and with --sources `top10-ph-mh`: a name per distinct selection rule."""
     name = Q.default_selection_name(config.top, config.top_by)
     return name + ("-" + "-".join(config.sources) if config.sources else "")
 
 
-def select_stage(config: Any, store: Store, task: str, stages: Any) -> tuple[str | None, Store]:
+def select_stage(config: TrainPipelineConfig, store: Store, task: str, stages: StageLog) -> tuple[str | None, Store]:
     """With --top, the top-X selection (made unless one with the same definition exists); else --select."""
     from dtdata.pipelines import select
 
@@ -87,12 +131,12 @@ def select_stage(config: Any, store: Store, task: str, stages: Any) -> tuple[str
         return (config.select, store) if config.select is None else _fresh_selection(config.select, store, task, stages)
     name = selection_name(config)
     with stages.stage("select") as note:
-        have = store.task(task).get("selections", {}).get(name)
-        want = {"top": config.top, "by": config.top_by, "reward": config.reward,
-                "sources": list(config.sources) if config.sources is not None else None}
-        if have is not None and all(have.get(k) == v for k, v in want.items()) \
-                and select.stale_reason(store.task(task), name) is None:
-            note.update(status="reused", detail=f"{name}: {have.get('episodes')} episodes")
+        meta = store.meta(task)
+        have = meta.selection(name)
+        same = have is not None and (have.top, have.by, have.reward, have.sources) == (
+            config.top, config.top_by, config.reward, tuple(config.sources) if config.sources is not None else None)
+        if have is not None and same and select.stale_reason(meta, name) is None:
+            note.update(status="reused", detail=f"{name}: {have.episodes} episodes")
             return name, store
         result = select.run(select.SelectConfig(store.path, top=config.top, by=config.top_by, reward=config.reward,
                                                 name=name, sources=config.sources, task=task))
@@ -100,16 +144,16 @@ def select_stage(config: Any, store: Store, task: str, stages: Any) -> tuple[str
     return name, Store.open(store.path)
 
 
-def _fresh_selection(name: str, store: Store, task: str, stages: Any) -> tuple[str, Store]:
+def _fresh_selection(name: str, store: Store, task: str, stages: StageLog) -> tuple[str, Store]:
     """`--select NAME`: made again first when what it was made from has changed since."""
-    from dtdata.errors import DtdataError, StoreError
     from dtdata.pipelines import select
 
-    reason = select.stale_reason(store.task(task), name)
-    if reason is None:
+    meta = store.meta(task)
+    reason = select.stale_reason(meta, name)
+    record = meta.selection(name)
+    if reason is None or record is None:
         return name, store
     with stages.stage("select") as note:
-        record = store.task(task)["selections"][name]
         try:
             result = select.run(select.config_of(store.path, name, record, task))
         except DtdataError as exc:
@@ -118,7 +162,3 @@ def _fresh_selection(name: str, store: Store, task: str, stages: Any) -> tuple[s
         note["detail"] = f"{name} made again ({reason}): {sum(t.episodes for t in result.tasks)} episodes"
     return name, Store.open(store.path)
 
-
-def _bar(progress: Any) -> Any:
-    """Other pipelines report (description, done, total)."""
-    return None if progress is None else (lambda desc, done, total: progress(desc, done, total))

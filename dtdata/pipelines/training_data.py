@@ -2,7 +2,8 @@
 `EpisodeArrays` (state = the chosen obs keys side by side, the action, the relabelled reward).
 
 Reads only the columns it needs, only for the chosen episodes. Lives with the pipelines, not in `learn/`: the
-training code never sees the store.
+training code never sees the store. Used by `train` (its load stage), `evaluate` and `export lerobot`; the
+domain constants it defaults to (`DEFAULT_OBS_KEYS`, per-source horizons) are in `schemas`.
 """
 
 from __future__ import annotations
@@ -21,19 +22,13 @@ from dtdata.io.store import Store, column_to_numpy
 
 log = logging.getLogger(__name__)
 
-#: robomimic's low-dim observation for the single-arm tasks (its bc_rnn low_dim configs)
-DEFAULT_OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
-#: robomimic's rollout horizons per source (its Lift and Can configs); unknown sources get the longest
-SOURCE_HORIZONS = {"ph": 400, "mh": 500, "mg": 400}
-DEFAULT_HORIZON = max(SOURCE_HORIZONS.values())
-
 
 @dataclass(frozen=True)
 class DataSpec:
     """What to train on. None means: the store's only task, every source, no selection."""
 
     reward: str
-    obs_keys: tuple[str, ...] = DEFAULT_OBS_KEYS
+    obs_keys: tuple[str, ...] = S.DEFAULT_OBS_KEYS
     task: str | None = None
     sources: tuple[str, ...] | None = None
     select: str | None = None
@@ -71,21 +66,16 @@ class TrainingData:
         }
 
 
-def horizon_for(sources: list[str]) -> int:
-    """The evaluation horizon of a run: the longest of its training sources' horizons."""
-    return max((SOURCE_HORIZONS.get(s, DEFAULT_HORIZON) for s in sources), default=DEFAULT_HORIZON)
-
-
 def known_selections(store: Store, task: str, episodes: Any) -> list[str]:
     """Selection names and robomimic filter keys usable with --select."""
     keys = set(episodes[Q.FILTER_KEYS].explode().drop_nulls().unique().to_list())
-    return sorted(keys | set(store.task(task).get("selections", {})))
+    return sorted(keys | set(store.meta(task).selections))
 
 
 def choose_episodes(store: Store, task: str, spec: DataSpec) -> Any:
     """The episodes table rows the run trains on (polars), in episode order."""
     episodes = store.episodes(task)
-    have = sorted(episodes[Q.SOURCE].unique().to_list(), key=lambda s: (-Q.TIER.get(s, 0), s))
+    have = S.by_tier(episodes[Q.SOURCE].unique().to_list())
     if spec.sources is not None:
         missing = [s for s in spec.sources if s not in have]
         if missing:
@@ -110,7 +100,7 @@ def load(store: Store, spec: DataSpec) -> TrainingData:
     from dtdata.learn.windows import EpisodeArrays
 
     task = spec.task or store.only_task()
-    tm = store.task(task)
+    meta = store.meta(task)
     definition = _reward_definition(store, task, spec.reward)
     chosen = choose_episodes(store, task, spec)
     ids = chosen[S.EPISODE].to_numpy().astype(np.int64)
@@ -122,7 +112,7 @@ def load(store: Store, spec: DataSpec) -> TrainingData:
         raise ConfigError(f"obs key {absent[0].removeprefix('obs.')!r} is not in task {task!r} (obs keys: "
                           f"{', '.join(keys)})")
     reward_col = S.reward_column(spec.reward)
-    sources = sorted(set(chosen[Q.SOURCE].to_list()), key=lambda s: (-Q.TIER.get(s, 0), s))
+    sources = S.by_tier(set(chosen[Q.SOURCE].to_list()))
     table = store.read_steps(task, [*obs_cols, S.ACTION, reward_col], episodes=ids, sources=sources)
     table = table.sort_by([(S.EPISODE, "ascending"), (S.STEP, "ascending")])
     offsets = _offsets(table[S.EPISODE].to_numpy(), ids, chosen[Q.LENGTH].to_numpy(), store.path / task)
@@ -138,18 +128,18 @@ def load(store: Store, spec: DataSpec) -> TrainingData:
     return TrainingData(
         arrays=arrays, task=task, episode_ids=ids, obs_keys=tuple(spec.obs_keys),
         obs_widths={k: p.shape[1] for k, p in zip(spec.obs_keys, parts, strict=True)},
-        reward=spec.reward, reward_definition=definition, env_args=tm["sources"][sources[0]]["env_args"],
+        reward=spec.reward, reward_definition=definition, env_args=meta.env_args(sources[0]),
         by_source=_by_source(chosen, sources),
     )
 
 
 def _reward_definition(store: Store, task: str, reward: str) -> dict[str, Any]:
-    tm = store.task(task)
-    if reward not in tm["rewards"] or S.reward_column(reward) not in store.steps_schema(task).names:
-        have = ", ".join(tm["rewards"]) or "none"
+    rewards = store.meta(task).rewards
+    if reward not in rewards or S.reward_column(reward) not in store.steps_schema(task).names:
+        have = ", ".join(rewards) or "none"
         raise StoreError(f"task {task!r} has no relabelled reward {reward!r} (relabelled: {have}); run "
                          f"`dtdata relabel {store.path} --reward {reward}`", file=store.path, field="rewards")
-    return dict(tm["rewards"][reward])
+    return rewards[reward]
 
 
 def _offsets(episode_col: np.ndarray, ids: np.ndarray, lengths: np.ndarray, where: Any) -> np.ndarray:

@@ -1,0 +1,117 @@
+"""The configuration of `dtdata train` (its own module, so the stages and the pipeline both import it).
+
+Every default of `dtdata train` is declared here once; the CLI reads them. Options the learn side checks
+(model sizes, learning rate, device) are validated by building its configs, and its ValueErrors come back
+as one ConfigError naming the CLI option.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from dtdata import quality as Q
+from dtdata import rewards as R
+from dtdata import schemas as S
+from dtdata.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TrainPipelineConfig:
+    inputs: tuple[Path, ...]  # one store folder, or robomimic HDF5 files
+    out: Path  # the run folder
+    model: str = "dt"  # a key of dtdata.learn.baselines.MODELS
+    context: int | None = None  # None: the model's default (DT 20, BC 1)
+    head: str = "gmm"
+    tokens: str = "stacked"
+    size: str = "small"
+    dropout: float = 0.1
+    reward: str = "semi-sparse"
+    select: str | None = None  # a selection or filter key to train on (%BC)
+    top: float | None = None  # make a top-X selection first (a fraction in (0, 1]) and train on it
+    top_by: str = "trajectories"
+    sources: tuple[str, ...] | None = None
+    task: str | None = None
+    store: Path | None = None  # where HDF5 inputs are converted to; None: RUN_DIR/store
+    obs_keys: tuple[str, ...] = S.DEFAULT_OBS_KEYS
+    steps: int = 3000
+    batch_size: int = 64
+    # above the DT reference's 1e-4 (tuned for 100k steps): measured best for runs of a few thousand steps
+    lr: float = 5e-4
+    warmup_steps: int = 100
+    seed: int = 0
+    device: str = "auto"
+    rtg_scale: float | None = None  # None: 1 / the largest absolute training return
+    eval_episodes: int = 50  # 0: do not evaluate
+    eval_horizon: int | None = None
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "inputs", tuple(Path(p) for p in self.inputs))
+        object.__setattr__(self, "out", Path(self.out))
+        if not self.inputs:
+            raise ConfigError("give a store folder or robomimic HDF5 files to train on")
+        if len(self.inputs) > 1 and any(p.is_dir() for p in self.inputs):
+            raise ConfigError("give one store folder, or HDF5 files, not both")
+        R.get(self.reward)
+        if self.select is not None and self.top is not None:
+            raise ConfigError("--select and --top both choose the episodes; give one")
+        if self.top is not None and not 0 < self.top <= 1:
+            raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
+        if self.top_by not in Q.TOP_BY:
+            raise ConfigError(f"--by must be one of {', '.join(Q.TOP_BY)}, got {self.top_by!r}")
+        if self.sources is not None and not self.sources:
+            raise ConfigError("--sources is empty")
+        if not self.obs_keys:
+            raise ConfigError("--obs-keys is empty")
+        for name in ("eval_episodes",):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 0, got {getattr(self, name)!r}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ConfigError(f"--workers must be an integer >= 1, got {self.workers!r}")
+        if self.eval_horizon is not None and self.eval_horizon < 1:
+            raise ConfigError(f"--horizon must be >= 1, got {self.eval_horizon}")
+        if self.rtg_scale is not None and not self.rtg_scale > 0:
+            raise ConfigError(f"rtg_scale must be > 0, got {self.rtg_scale}")
+        self.model_config(state_dim=1, act_dim=1)
+        self.train_config()
+
+    def model_config(self, state_dim: int, act_dim: int) -> Any:
+        from dtdata.learn.baselines import MODELS, ModelOptions, build_model_config
+
+        if self.model not in MODELS:
+            raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
+        try:
+            options = ModelOptions(self.context, self.head, self.tokens, self.size, self.dropout)
+            return build_model_config(self.model, state_dim, act_dim, options)
+        except ValueError as exc:
+            raise _usage_error(exc) from None
+
+    def train_config(self) -> Any:
+        from dtdata.learn.trainer import TrainConfig
+
+        try:
+            return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr,
+                               warmup_steps=self.warmup_steps, seed=self.seed, device=self.device,
+                               log_every=max(1, min(100, self.steps // 50)))
+        except ValueError as exc:
+            raise _usage_error(exc) from None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.update(inputs=[str(p) for p in self.inputs], out=str(self.out),
+                 store=None if self.store is None else str(self.store))
+        return d
+
+
+#: learn-side option names (their ValueErrors start with one) -> the CLI option
+_OPTIONS = {"context": "context", "head": "head", "tokens": "tokens", "size": "size", "dropout": "dropout",
+            "steps": "steps", "batch_size": "batch-size", "lr": "lr", "warmup_steps": "warmup-steps",
+            "device": "device"}
+
+
+def _usage_error(exc: ValueError) -> ConfigError:
+    message = str(exc)
+    option = _OPTIONS.get(message.split(" ", 1)[0])
+    return ConfigError(f"--{option}: {message}" if option else message)
