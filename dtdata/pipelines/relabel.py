@@ -303,10 +303,8 @@ def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, s
 
 
 def _provenance(signals: frozenset[str]) -> dict[str, Any]:
-    import mujoco
-    import robosuite
-
     import dtdata
+    from dtdata.sim.env import versions
 
-    return {"dtdata": dtdata.__version__, "robosuite": robosuite.__version__, "mujoco": mujoco.__version__,
+    return {"dtdata": dtdata.__version__, **versions(),
             "signals": sorted(signals), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

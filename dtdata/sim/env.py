@@ -144,24 +144,6 @@ def _env_kwargs(env_args: dict[str, Any]) -> dict[str, Any]:
     return kwargs
 
 
-class _DropAbsentPartWarnings(logging.Filter):
-    """robosuite warns on every reset that a Panda has no torso, head, base or legs for the standard BASIC
-    composite config to drive; that is expected and would bury anything worth reading."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "but the robot does not have this component" not in record.getMessage()
-
-
-def _quiet_robosuite() -> None:
-    robosuite_log = logging.getLogger("robosuite_logs")
-    if not any(isinstance(f, _DropAbsentPartWarnings) for f in robosuite_log.filters):
-        robosuite_log.addFilter(_DropAbsentPartWarnings())
-    # robosuite logs every controller-config load at INFO through its own handler; warnings still show, once
-    # (not again through the root logger's handler)
-    robosuite_log.setLevel(logging.WARNING)
-    robosuite_log.propagate = False
-
-
 def make_env(
     env_args: dict[str, Any],
     *,
@@ -182,7 +164,6 @@ def make_env(
 
     if env_name not in robosuite.ALL_ENVIRONMENTS:
         raise SimulationError(f"robosuite has no environment {env_name!r}", field="env_args.env_name")
-    _quiet_robosuite()
     warn_version(env_args)
     kwargs = _env_kwargs(env_args)
     kwargs.update(has_renderer=False, ignore_done=True, use_camera_obs=False)
@@ -418,6 +399,14 @@ def observe_fidelity(env: Any, plan: tuple[str, list[str], list[str], list[str]]
         if active:
             out[mode]["object"] = np.concatenate([np.atleast_1d(np.array(obs[n].obs)) for n in active])
     return out
+
+
+def versions() -> dict[str, str]:
+    """The robosuite and MuJoCo versions installed (a relabel records them)."""
+    import mujoco
+    import robosuite
+
+    return {"robosuite": robosuite.__version__, "mujoco": mujoco.__version__}
 
 
 def check_success(env: Any) -> bool:
