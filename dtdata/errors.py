@@ -45,3 +45,7 @@ class ConfigError(DtdataError):
 
 class EngineError(DtdataError):
     """Distributed or parallel work failed for a reason of its own (a lost worker, an unreachable cluster)."""
+
+
+class TrainingError(DtdataError):
+    """Training itself failed (the loss diverged)."""

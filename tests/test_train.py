@@ -174,3 +174,11 @@ def test_out_must_be_a_run_folder(tmp_path):
     (tmp_path / "busy" / "notes.txt").write_text("mine")
     with pytest.raises(ConfigError, match="not empty and not a run folder"):
         T.run(T.TrainPipelineConfig(inputs=(tmp_path / "x.hdf5",), out=tmp_path / "busy"))
+
+
+def test_diverging_loss_is_one_error_line(one_shot, tmp_path):
+    res = runner.invoke(app, ["train", str(one_shot.store), "--out", str(tmp_path / "r"), "--eval-episodes", "0",
+                              "--model", "bc", "--steps", "20", "--batch-size", "8", "--lr", "1e30", "--device", "cpu"])
+    assert res.exit_code == 1, res.output
+    assert res.output.startswith("error: --lr: training ") and res.output.rstrip().endswith("try a lower lr")
+    assert len(res.output.strip().splitlines()) == 1

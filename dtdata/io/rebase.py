@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io.atomic import link_or_copy, write_table_atomic
 
 _MISSING: Any = object()
 FILTER_KEYS = "filter_keys"
@@ -169,8 +170,6 @@ def index(folder: Path) -> dict[str, tuple[int, int]]:
 def rebase_task(ours: Path, theirs: Path, base_index: dict[str, tuple[int, int]], base_episodes: Path | None,
                 reads: Reads) -> None:
     """Make the staged task folder `ours` hold our changes on top of `theirs`, or raise Conflict."""
-    from dtdata.io.store import _link_or_copy
-
     their_index = index(theirs)
     our_index = index(ours)
     both: list[str] = []
@@ -184,7 +183,7 @@ def rebase_task(ours: Path, theirs: Path, base_index: dict[str, tuple[int, int]]
             (ours / rel).unlink(missing_ok=True)
             if t is not None:
                 (ours / rel).parent.mkdir(parents=True, exist_ok=True)
-                _link_or_copy(str(theirs / rel), str(ours / rel))
+                link_or_copy(str(theirs / rel), str(ours / rel))
         elif rel in (S.EPISODES_FILE, S.MODELS_FILE):
             both.append(rel)
         else:
@@ -206,8 +205,6 @@ def _table(path: Path | None) -> pa.Table | None:
 
 
 def _write(table: pa.Table, path: Path) -> None:
-    from dtdata.io.store import write_table_atomic
-
     write_table_atomic(table, path)  # renamed over the entry: a hard-linked committed file is never written through
 
 

@@ -28,7 +28,7 @@ from dtdata import schemas as S
 from dtdata.errors import StoreError
 from dtdata.io import commit as C
 from dtdata.io import rebase as RB
-from dtdata.io.atomic import partial_path, write_json_atomic, write_table_atomic
+from dtdata.io.atomic import link_or_copy, partial_path, write_json_atomic, write_table_atomic
 from dtdata.io.layout import frames_columns, iter_file_steps
 from dtdata.io.manifest import FileEntry, ManifestEdits, TaskMeta, new_manifest
 
@@ -188,6 +188,16 @@ class Store:
         filt = pc.field(S.EPISODE).isin(pa.array(np.asarray(episodes, dtype=np.int64))) if episodes is not None else None
         return dataset.to_table(columns=cols, filter=filt)
 
+    def part_columns(self, part: str | Path) -> list[str]:
+        """The columns a steps part holds (its Parquet schema's names)."""
+        return pq.read_schema(self.resolve(part)).names
+
+    def read_row_group(self, part: str | Path, index: int, columns: Sequence[str]) -> pa.Table:
+        """One row group of a steps part (whole episodes): `episode` and those of `columns` the part holds."""
+        pf = pq.ParquetFile(self.resolve(part))
+        have = [c for c in columns if c in pf.schema_arrow.names and c != S.EPISODE]
+        return pf.read_row_group(index, columns=[S.EPISODE, *have])
+
     def iter_part_row_groups(self, part: str | Path, columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
         """A file's steps in order, given its steps part; each table holds whole episodes.
 
@@ -263,9 +273,9 @@ class Transaction(ManifestEdits):
             src = C.task_dir(self.store.path, self.base, task)
             self.staging.mkdir(parents=True, exist_ok=True)
             if src.exists():
-                shutil.copytree(src, dst, copy_function=_link_or_copy, ignore=shutil.ignore_patterns(".*"))
+                shutil.copytree(src, dst, copy_function=link_or_copy, ignore=shutil.ignore_patterns(".*"))
                 if (src / S.EPISODES_FILE).exists():  # the base the episodes table is re-based from
-                    _link_or_copy(str(src / S.EPISODES_FILE), str(self._base_episodes(task)))
+                    link_or_copy(str(src / S.EPISODES_FILE), str(self._base_episodes(task)))
             else:
                 dst.mkdir(parents=True)
             self._base_index[task] = RB.index(dst)
@@ -409,13 +419,6 @@ class Transaction(ManifestEdits):
             Path(self._lock.lock_file).unlink(missing_ok=True)
         self._lock.release()
         self._lock = None
-
-
-def _link_or_copy(src: str, dst: str) -> None:
-    try:
-        os.link(src, dst)
-    except OSError:
-        shutil.copy2(src, dst)
 
 
 def to_arrow(arr: np.ndarray, width: int | None) -> pa.Array:

@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from dtdata import rewards as R
 from dtdata import schemas as S
@@ -216,7 +215,7 @@ def _check_inputs(store: Store, task: str, eps) -> None:
     specs = store.column_specs(task)
     for entry in store.meta(task).files():
         for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
-            if col not in specs or col not in pq.read_schema(store.resolve(entry.part)).names:
+            if col not in specs or col not in store.part_columns(entry.part):
                 raise InputError("missing dataset: relabelling replays recorded states", file=entry.name, field=ds)
     missing = eps.filter(eps["model_sha256"].is_null())
     if missing.height:
@@ -249,10 +248,9 @@ def _shard_inputs(store: Store, task: str, shards: list[Shard],
 
 
 def _read_group(store: Store, sh: Shard, specs: dict[str, S.ColumnSpec]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    part = pq.ParquetFile(store.resolve(sh.part))
     want = [S.STATE, S.ACTION, *(f"obs.{k}" for k in FIDELITY_KEYS), S.REWARD, S.DONE]
-    cols = [c for c in want if c in part.schema_arrow.names]
-    group = part.read_row_group(sh.row_group, columns=[S.EPISODE, *cols])
+    group = store.read_row_group(sh.part, sh.row_group, want)
+    cols = group.column_names[1:]
     return {c: column_to_numpy(group[c], specs[c].shape) for c in cols}, group[S.EPISODE].to_numpy()
 
 

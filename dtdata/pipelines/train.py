@@ -15,12 +15,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import shutil
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from dtdata import schemas as S
-from dtdata.errors import ConfigError
+from dtdata.errors import ConfigError, TrainingError
 from dtdata.io.atomic import atomic_path, write_table_atomic
 from dtdata.io.runs import (
     CHECKPOINT,
@@ -36,11 +37,12 @@ from dtdata.io.store import Store
 from dtdata.pipelines import stages as ST
 from dtdata.pipelines.evaluate import EvaluateResult
 from dtdata.pipelines.stages import StageLog, StageSummary, require_inputs
-from dtdata.pipelines.train_config import TrainPipelineConfig
+from dtdata.pipelines.train_config import TrainPipelineConfig, usage_error
 from dtdata.pipelines.training_data import DataSpec, TrainingData
 from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 __all__ = ["CHECKPOINT", "METRICS", "STORE_DIR", "TrainPipelineConfig", "TrainPipelineResult", "require_inputs",
            "run"]
@@ -82,7 +84,7 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
                 data = _load(config, store, task, select, files)
                 note["detail"] = f"{data.arrays.n_episodes} episodes, {data.arrays.states.shape[0]} steps"
             with stages.stage("train") as note:
-                trained, resolved = _train(config, data, run_dir, progress)
+                trained, resolved = _learn_errors(lambda: _train(config, data, run_dir, progress))
                 note["detail"] = f"{trained.steps} steps, loss {trained.final_loss:.4f}, {trained.device}"
     if follower:  # rank 0 writes the run folder and evaluates
         return TrainPipelineResult(run_dir, store.path, stages.done, data.summary(), {}, None, select)
@@ -132,6 +134,20 @@ def _load(config: TrainPipelineConfig, store: Store, task: str, select: str | No
     spec = DataSpec(reward=config.reward, obs_keys=config.obs_keys, task=task, sources=config.sources,
                     select=select, source_files=files)
     return training_data.load(store, spec)
+
+
+def _learn_errors(fn: Callable[[], T]) -> T:
+    """learn/ speaks ValueError (an option out of range) and FloatingPointError (the loss diverged); at this
+    boundary they become a ConfigError naming the CLI option, and a TrainingError naming --lr."""
+    try:
+        return fn()
+    except FloatingPointError as exc:
+        raise TrainingError(str(exc), field="--lr") from None
+    except ValueError as exc:
+        if "nan" in str(exc):  # torch.distributions refusing a non-finite policy output: the loss diverged
+            raise TrainingError("training diverged (the policy's outputs are not finite); try a lower lr",
+                                field="--lr") from None
+        raise usage_error(exc) from None
 
 
 def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,

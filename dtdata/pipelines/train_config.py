@@ -86,7 +86,7 @@ class TrainPipelineConfig:
             options = ModelOptions(self.context, self.head, self.tokens, self.size, self.dropout)
             return build_model_config(self.model, state_dim, act_dim, options)
         except ValueError as exc:
-            raise _usage_error(exc) from None
+            raise usage_error(exc) from None
 
     def train_config(self) -> Any:
         from dtdata.learn.trainer import TrainConfig
@@ -96,7 +96,7 @@ class TrainPipelineConfig:
                                warmup_steps=self.warmup_steps, seed=self.seed, device=self.device,
                                log_every=max(1, min(100, self.steps // 50)))
         except ValueError as exc:
-            raise _usage_error(exc) from None
+            raise usage_error(exc) from None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -111,7 +111,7 @@ _OPTIONS = {"context": "context", "head": "head", "tokens": "tokens", "size": "s
             "device": "device"}
 
 
-def _usage_error(exc: ValueError) -> ConfigError:
+def usage_error(exc: ValueError) -> ConfigError:
     message = str(exc)
     option = _OPTIONS.get(message.split(" ", 1)[0])
     return ConfigError(f"--{option}: {message}" if option else message)
