@@ -174,7 +174,8 @@ def export(
 def relabel(
     store: Annotated[Path, typer.Argument(help="Store folder.")],
     reward: Annotated[str, typer.Option(help="all, dense, sparse, semi-sparse, or a comma-separated list.")] = "all",
-    horizon: Annotated[int, typer.Option(help="Semi-sparse H: the success bonus is max(H - t* - 1, 0).")] = 500,
+    horizon: Annotated[int, typer.Option("--bonus-horizon", "--horizon", help=(
+        "Semi-sparse H: the success bonus is max(H - t* - 1, 0) (--horizon is the older spelling)."))] = 500,
     base: Annotated[str, typer.Option(help="Semi-sparse base reward: dense, sparse or zero.")] = "dense",
     workers: Annotated[int, typer.Option(help="Worker processes, one env each.")] = 1,
     engine: Annotated[str, typer.Option(help="local (process pool) or ray (a Ray cluster; needs the ray extra).")] = "local",
@@ -416,7 +417,9 @@ def train(
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:1, ...")] = "auto",
     eval_episodes: Annotated[int, typer.Option(help="Evaluation episodes after training (0: none).")] = 50,
-    horizon: Annotated[int | None, typer.Option(help="Evaluation horizon (default: the sources', PH 400, MH 500, MG 400).")] = None,
+    horizon: Annotated[int | None, typer.Option("--eval-horizon", "--horizon", help=(
+        "Steps per evaluation episode (default: the sources', PH 400, MH 500, MG 400; --horizon is the older "
+        "spelling)."))] = None,
     workers: Annotated[int, typer.Option(help="Worker processes for relabelling and evaluation.")] = 1,
     as_json: JsonOpt = False,
 ) -> None:
@@ -457,7 +460,9 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="Seeded episodes (seeds SEED..SEED+N-1).")] = 50,
     target_return: Annotated[str, typer.Option(help="p95 (of the training returns), p50, p90, max, mean, or a number.")] = "p95",
     workers: Annotated[int, typer.Option(help="Worker processes; each steps its envs together.")] = 1,
-    horizon: Annotated[int | None, typer.Option(help="Steps per episode (default: the training sources', PH 400, MH 500, MG 400).")] = None,
+    horizon: Annotated[int | None, typer.Option("--eval-horizon", "--horizon", help=(
+        "Steps per episode (default: the training sources', PH 400, MH 500, MG 400; --horizon is the older "
+        "spelling)."))] = None,
     seed: Annotated[int, typer.Option(help="First env seed.")] = 0,
     record: Annotated[bool, typer.Option(help="Record the rollouts as a store in RUN_DIR/rollouts.")] = True,
     engine: Annotated[str, typer.Option(help="local (process pool) or ray (rollouts on a Ray cluster).")] = "local",

@@ -197,3 +197,19 @@ def test_cli_errors(tmp_path):
     assert res.exit_code == 2
     with pytest.raises(InputError):
         E.read_run(tmp_path)
+
+
+@pytest.mark.parametrize("verb", ["evaluate", "train"])
+def test_eval_horizon_and_its_older_spelling_reach_the_config(verb, tmp_path):
+    for spelling in ("--eval-horizon", "--horizon"):
+        args = [verb, str(tmp_path)] + (["--out", str(tmp_path / "r")] if verb == "train" else [])
+        res = runner.invoke(app, [*args, spelling, "0"])
+        assert res.exit_code == 2, res.output
+        assert "--horizon must be" in res.output and ">= 1, got 0" in res.output
+
+
+def test_bonus_horizon_and_its_older_spelling_reach_the_reward_params(tmp_path):
+    for spelling in ("--bonus-horizon", "--horizon"):
+        res = runner.invoke(app, ["relabel", str(tmp_path), spelling, "-1"])
+        assert res.exit_code == 2, res.output
+        assert "--horizon must be >= 0, got -1" in res.output

@@ -12,7 +12,6 @@ import base64
 import json
 import os
 import re
-import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import h5py
 import numpy as np
 
 from dtdata.errors import InputError
+from dtdata.io.atomic import partial_path
 
 REQUIRED_DEMO_DATASETS = ("actions",)
 
@@ -235,8 +235,7 @@ def write_file(path: str | Path, meta: FileMeta, demos: Iterable[Demo], *, compr
     """Write a robomimic file, staged beside `path` and renamed into place when complete."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
+    tmp = partial_path(path)
     try:
         with h5py.File(tmp, "w") as h5:
             _set_attrs(h5, meta.root_attrs)

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import uuid
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from dtdata.io.atomic import atomic_path
 
 _META = b"dtdata.shard"
 
@@ -35,9 +35,8 @@ class ShardSet:
     def write(self, shard_id: str, table: pa.Table, meta: dict[str, Any]) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         table = table.replace_schema_metadata({_META: json.dumps(meta, default=float).encode()})
-        tmp = self.dir / f".{shard_id}.{uuid.uuid4().hex[:8]}.partial"
-        pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, self._path(shard_id))
+        with atomic_path(self._path(shard_id)) as tmp:
+            pq.write_table(table, tmp, compression="zstd")
 
     def read(self, shard_id: str) -> tuple[pa.Table, dict[str, Any]]:
         table = pq.read_table(self._path(shard_id))

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -29,6 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from dtdata.io.atomic import atomic_path
 from dtdata.learn import distributed
 from dtdata.learn.model import ModelConfig, Policy
 from dtdata.learn.windows import EpisodeArrays, Normalizer, WindowSampler, episode_returns, make_dataloader
@@ -146,22 +146,16 @@ def _optimizer(policy: Policy, cfg: TrainConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(groups, lr=cfg.lr)
 
 
-def _stage(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
 def _write_metrics(path: Path, steps: np.ndarray, curve: _Curve) -> None:
     columns = [pa.array(steps), pa.array(curve.loss), pa.array(curve.lr), pa.array(curve.elapsed_s)]
     table = pa.Table.from_arrays(columns, schema=METRICS_SCHEMA)
-    tmp = _stage(path)
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    tmp = _stage(path)
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
 
 
 class _Loss(torch.nn.Module):

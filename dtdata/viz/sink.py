@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from dtdata.errors import ConfigError
+from dtdata.io.atomic import partial_path
 
 APP_ID = "dtdata"
 SINKS = ("auto", "save", "spawn", "serve")
@@ -78,7 +79,7 @@ class Recording:
         if target.sink == "save":
             final = Path(target.where)
             final.parent.mkdir(parents=True, exist_ok=True)
-            self._partial = final.with_name(f".{final.name}.{uuid.uuid4().hex[:8]}.partial")
+            self._partial = partial_path(final)
             self.stream.save(self._partial)
         elif target.sink == "serve":
             self.stream.serve_web(open_browser=False, web_port=port, grpc_port=GRPC_PORT)
