@@ -258,7 +258,8 @@ def test_evaluation_uses_the_training_data_semantics(can_stores, tmp_path):
 
 def test_training_obs_mode_without_a_record_is_robomimic(tmp_path):
     """No store (or no fidelity columns) to read: robomimic's semantics, said to be a default."""
+    from dtdata.io.runs import RunRecord
     from dtdata.pipelines.evaluate import training_obs_mode
 
     info = {"resolved": {"store": str(tmp_path / "gone"), "task": "can"}, "data": {"by_source": {"ph": {}}}}
-    assert training_obs_mode(info) == ("robomimic", "default")
+    assert training_obs_mode(RunRecord.of(info)) == ("robomimic", "default")
