@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 ORACLE  := $(VENV)/.oracle
 DEMO    ?= demo-out
 
-.PHONY: install test demo lint bench clean check-lerobot
+.PHONY: install test demo lint bench clean check-lerobot reproduce
 
 install: $(STAMP)
 
@@ -34,6 +34,10 @@ lint: install
 demo: install
 	DEMO=$(DEMO) bash scripts/demo.sh
 
+# The seed's result table on generated Lift-All and Can-All -> RESULTS.md (about 90 minutes on 2 cores).
+reproduce: install
+	$(BIN)/python scripts/reproduce.py
+
 bench: install $(ORACLE)
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,bench]'
 	$(BIN)/python -m benchmarks.run
@@ -57,4 +61,4 @@ check-lerobot: install $(LRSTAMP)
 	CHECK=$(CHECK) DT=$(BIN)/dtdata PY=$(BIN)/python LRPY=$(LRVENV)/bin/python bash scripts/check_lerobot.sh
 
 clean:
-	rm -rf $(DEMO) $(CHECK) .pytest_cache
+	rm -rf $(DEMO) $(CHECK) reproduce-out .pytest_cache

@@ -455,7 +455,7 @@ def train(
 def evaluate(
     run_dir: Annotated[Path, typer.Argument(help="A run folder made by `dtdata train`.")],
     episodes: Annotated[int, typer.Option(help="Seeded episodes (seeds SEED..SEED+N-1).")] = 50,
-    target_return: Annotated[str, typer.Option(help="p95 (of the training returns), p50, p90, max, mean, or a number.")] = "p95",
+    target_return: Annotated[str, typer.Option(help="p95 (of the training returns), p10, p25, p50, p90, max, mean, or a number.")] = "p95",
     workers: Annotated[int, typer.Option(help="Worker processes; each steps its envs together.")] = 1,
     horizon: Annotated[int | None, typer.Option(help="Steps per episode (default: the training sources', PH 400, MH 500, MG 400).")] = None,
     seed: Annotated[int, typer.Option(help="First env seed.")] = 0,

@@ -96,7 +96,7 @@ class PolicyMetadata:
     model_config: ModelConfig
     normalizer: Normalizer
     rtg_scale: float
-    target_return: dict[str, float]  # training episodes' returns (unscaled): p50, p90, p95, max, mean
+    target_return: dict[str, float]  # training episodes' returns (unscaled): p10, p25, p50, p90, p95, max, mean
     train_config: dict[str, Any]
 
 
@@ -108,8 +108,10 @@ def resolve_device(name: str) -> torch.device:
 
 def target_return_stats(data: EpisodeArrays) -> dict[str, float]:
     returns = episode_returns(data.rewards, data.offsets)  # [n_episodes]
-    p50, p90, p95 = np.percentile(returns, [50, 90, 95])
+    p10, p25, p50, p90, p95 = np.percentile(returns, [10, 25, 50, 90, 95])
     return {
+        "p10": float(p10),
+        "p25": float(p25),
         "p50": float(p50),
         "p90": float(p90),
         "p95": float(p95),

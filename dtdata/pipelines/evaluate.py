@@ -50,7 +50,7 @@ Progress = Callable[..., None]  # (description, done, total)
 class EvaluateConfig:
     run_dir: Path
     episodes: int = 50
-    target_return: str | float = "p95"  # a statistic of the training returns (p50, p90, p95, max, mean) or a number
+    target_return: str | float = "p95"  # a statistic of the training returns (p10, p25, p50, p90, p95, max, mean) or a number
     workers: int = 1
     horizon: int | None = None  # None: the longest horizon of the training sources
     seed: int = 0  # episode i is played with env seed seed + i
