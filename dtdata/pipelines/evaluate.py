@@ -49,7 +49,7 @@ Z95 = 1.959963984540054  # standard normal quantile of 0.975
 class EvaluateConfig:
     run_dir: Path
     episodes: int = 50
-    target_return: str | float = "p95"  # a statistic of the training returns (p50, p90, p95, max, mean) or a number
+    target_return: str | float = "p95"  # a statistic of the training returns (p10, p25, p50, p90, p95, max, mean) or a number
     workers: int = 1
     horizon: int | None = None  # None: the longest horizon of the training sources
     seed: int = 0  # episode i is played with env seed seed + i
