@@ -193,3 +193,28 @@ def test_validate_checks_the_frames_part(image_store, tmp_path):
     pq.write_table(frames.slice(0, frames.num_rows - 1), store / FRAMES)  # one step short
     problems = validate(ValidateConfig(store)).problems
     assert [(p.file, p.field) for p in problems] == [(str(store / FRAMES), "episode")]
+
+
+def test_frames_are_stored_uncompressed_and_keys_zstd(image_store, image_file):
+    """The frames part's codecs as the README gives them; the content hash, taken beside the conversion, is the
+    file's."""
+    meta = pq.ParquetFile(image_store / FRAMES).metadata
+    for i in range(meta.num_row_groups):
+        codecs = {meta.row_group(i).column(j).path_in_schema: meta.row_group(i).column(j).compression
+                  for j in range(meta.num_columns)}
+        assert codecs.pop("episode") == codecs.pop("step") == "ZSTD"
+        assert set(codecs.values()) == {"UNCOMPRESSED"}
+    entry = json.loads((image_store / S.MANIFEST).read_text())["tasks"]["lift"]["files"][0]
+    assert entry["sha256"] == hashlib.sha256(image_file.read_bytes()).hexdigest()
+
+
+def test_a_background_write_error_reaches_the_caller(tmp_path):
+    from dtdata.io.layout import GroupWriter
+
+    schema = pa.schema([("episode", pa.int64())])
+    writer = GroupWriter(tmp_path / "part.parquet", schema, max_bytes=1, max_rows=1, background=True)
+    writer.add(pa.table({"episode": pa.array([0], pa.int64())}))  # fills a row group: written in the thread
+    with pytest.raises(ValueError, match="schema"):  # a table that does not match the schema fails in the thread
+        writer.add(pa.table({"episode": pa.array(["x"])}))
+        writer.close()
+    writer.discard()

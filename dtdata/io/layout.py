@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import bisect
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,11 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+
+#: codec of the frames part's heavy columns: none (their `episode` and `step` are zstd, as in the steps part).
+#: On noisy 84x84 renders zstd level 1 saved half the bytes and made `convert` about three times slower;
+#: uncompressed frames also read without a decode.
+FRAMES_CODEC = "none"
 
 
 def frames_columns(entry: dict[str, Any]) -> list[str]:
@@ -131,14 +137,20 @@ class GroupWriter:
 
     A row group closes before the episode that would take it past `max_bytes`, and after the episode that
     reaches `max_rows`; one episode larger than `max_bytes` is a row group of its own (episodes are never split).
+    With `background`, a closed row group is encoded and written by a thread of its own while the caller
+    gathers the next one (Parquet writing releases the GIL): at most one row group is written while another
+    fills, and a write error is raised by the next call.
     """
 
-    def __init__(self, path: Path, schema: pa.Schema, *, max_bytes: int, max_rows: int, **options: Any) -> None:
+    def __init__(self, path: Path, schema: pa.Schema, *, max_bytes: int, max_rows: int, background: bool = False,
+                 **options: Any) -> None:
         self.path, self.schema, self.max_bytes, self.max_rows = path, schema, max_bytes, max_rows
-        self.options = options
+        self.options = {"compression": "zstd", **options}
         self.writer: pq.ParquetWriter | None = None
         self.batch: list[pa.Table] = []
         self.rows = self.bytes = 0
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="dtdata-write") if background else None
+        self._pending: Future[None] | None = None
 
     def add(self, episode: pa.Table) -> None:
         if self.batch and self.bytes + episode.nbytes > self.max_bytes:
@@ -152,21 +164,48 @@ class GroupWriter:
     def flush(self) -> None:
         if not self.batch:
             return
-        if self.writer is None:
-            self.writer = pq.ParquetWriter(self.path, self.schema, compression="zstd", **self.options)
         table = pa.concat_tables(self.batch)
         self.batch, self.rows, self.bytes = [], 0, 0
-        self.writer.write_table(table, row_group_size=max(1, table.num_rows))
+        if self._pool is None:
+            self._write(table)
+            return
+        self._wait()
+        self._pending = self._pool.submit(self._write, table)
+
+    def _write(self, table: pa.Table | None) -> None:
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.path, self.schema, **self.options)
+        if table is not None:
+            self.writer.write_table(table, row_group_size=max(1, table.num_rows))
+
+    def _wait(self) -> None:
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
 
     def close(self) -> None:
         """Flush what is left and close the file (an empty file with the schema when nothing was added)."""
-        self.flush()
-        if self.writer is None:
-            self.writer = pq.ParquetWriter(self.path, self.schema, compression="zstd", **self.options)
-        self.writer.close()
+        try:
+            self.flush()
+            self._wait()
+            self._write(None)
+            self.writer.close()
+        finally:
+            self._shutdown()
 
     def discard(self) -> None:
         """Close without writing what is left (the command failed; its staging folder goes)."""
         self.batch = []
-        if self.writer is not None:
-            self.writer.close()
+        try:
+            self._wait()
+        except Exception:  # the command is failing already: its own error is the one to report
+            pass
+        finally:
+            self._shutdown()
+            if self.writer is not None:
+                self.writer.close()
+
+    def _shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None

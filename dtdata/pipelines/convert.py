@@ -14,6 +14,7 @@ import re
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io import robomimic as rm
-from dtdata.io.layout import GroupWriter, to_blob
+from dtdata.io.layout import FRAMES_CODEC, GroupWriter, to_blob
 from dtdata.io.store import Store, Transaction, new_task_manifest, to_arrow, write_table_atomic
 
 log = logging.getLogger(__name__)
@@ -104,7 +105,10 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
         for path in config.files:
             path = Path(path)
             t0 = time.perf_counter()
-            sha = file_sha256(path) if path.is_file() else None  # else the reader names what is wrong
+            # the content hash decides a skip only when the store holds a file of this name; otherwise it is
+            # computed beside the conversion (hashing releases the GIL) and recorded after it
+            hashing = _hash_beside(path) if path.is_file() and (config.force or not _named(store, path)) else None
+            sha = None if hashing is not None or not path.is_file() else file_sha256(path)
             same = None if config.force or sha is None else _unchanged(store, path, sha)
             if same is not None:
                 log.info("%s is in the store unchanged (sha256 %s): skipped", path.name, sha[:12])
@@ -120,7 +124,7 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
                     )
                 task = S.task_of(reader.meta.env_args["env_name"])
                 summaries.append(_convert_file(txn, reader, task, source, config, progress, t0))
-                txn.manifest["tasks"][task]["files"][-1]["sha256"] = sha
+                txn.manifest["tasks"][task]["files"][-1]["sha256"] = sha if hashing is None else hashing.result()
         if all(s.skipped for s in summaries):
             return ConvertResult(store=store.path, files=summaries)
         txn.manifest["provenance"]["converted_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
@@ -134,6 +138,19 @@ def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
         while block := f.read(chunk):
             digest.update(block)
     return digest.hexdigest()
+
+
+def _named(store: Store, path: Path) -> bool:
+    return any(entry["name"] == path.name for task in store.tasks for entry in store.files(task))
+
+
+def _hash_beside(path: Path) -> Future[str]:
+    """file_sha256 of `path` in a thread of its own (it holds only its read buffer)."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="dtdata-sha256")
+    try:
+        return pool.submit(file_sha256, path)
+    finally:
+        pool.shutdown(wait=False)
 
 
 def _unchanged(store: Store, path: Path, sha: str) -> tuple[str, dict[str, Any]] | None:
@@ -270,7 +287,8 @@ class _Writers:
         self.heavy = [c for c, s in specs.items() if S.is_heavy(s.dtype, s.shape)]
         schema = _schema(specs)
         self.light_names = [n for n in schema.names if n not in self.heavy]
-        bounds = {"max_bytes": config.row_group_bytes, "max_rows": config.batch_rows}
+        # each part written by a thread of its own while the next episodes are read
+        bounds = {"max_bytes": config.row_group_bytes, "max_rows": config.batch_rows, "background": True}
         self.light = GroupWriter(txn.path_for(part), pa.schema([schema.field(n) for n in self.light_names]),
                                  **bounds)
         self.frames = None
@@ -279,8 +297,9 @@ class _Writers:
             fields = [schema.field(n) for n in S.STEP_KEY_COLUMNS]
             fields += [pa.field(c, pa.binary(self.nbytes[c])) for c in self.heavy]
             # frames: one binary value per step; no dictionary pages or statistics (pixels do not repeat by row)
+            codecs = {**{c: "zstd" for c in S.STEP_KEY_COLUMNS}, **{c: FRAMES_CODEC for c in self.heavy}}
             self.frames = GroupWriter(txn.path_for(S.frames_part_path(part)), pa.schema(fields), **bounds,
-                                      use_dictionary=False, write_statistics=False)
+                                      compression=codecs, use_dictionary=False, write_statistics=False)
 
     def add(self, table: pa.Table) -> None:
         self.light.add(table.select(self.light_names))
