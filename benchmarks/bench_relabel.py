@@ -147,9 +147,10 @@ def replay_loop(hdf5: Path, repeats: int = 3) -> dict[str, Any]:
     return {"states": states, **t, "fast_vs_robosuite": r["median"], "fast_vs_robosuite_of_best": r["min"]}
 
 
-def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
+def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3, full: bool = True) -> dict[str, Any]:
     """Generate an MG file, convert it, then time the reference and robomimic's script and dtdata (1 and 2
-    workers) on it, `repeats` rounds alternating the four; each side's min and median."""
+    workers) on it, `repeats` rounds alternating the four; each side's min and median. Without `full`, only
+    robomimic's script and dtdata's two runs (no reference, replay loop or profile)."""
     from benchmarks.timing import alternate, ratio
     from dtdata.pipelines.convert import ConvertConfig
     from dtdata.pipelines.convert import run as convert
@@ -176,14 +177,21 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3)
 
     sides = {"reference": reference, "robomimic": lambda: robomimic_script(files["mg"], workdir),
              "dtdata_1": lambda: dtdata(1), "dtdata_2": lambda: dtdata(2)}
+    if not full:
+        del sides["reference"]
     t = alternate(sides, repeats)
     states = counts["dtdata"]["states"]
-    assert counts["reference"]["states"] == states
+    assert not full or counts["reference"]["states"] == states
     for side in t.values():
         side["states_per_s"] = states / side["median"]
         side["states_per_s_best"] = states / side["min"]
-    speedup, scaling = ratio(t["reference"], t["dtdata_1"]), ratio(t["dtdata_1"], t["dtdata_2"])
-    own = ratio(t["robomimic"], t["dtdata_1"])
+    scaling, own = ratio(t["dtdata_1"], t["dtdata_2"]), ratio(t["robomimic"], t["dtdata_1"])
+    if not full:
+        return {"file": files["mg"].name, "episodes": counts["dtdata"]["episodes"], "states": states,
+                "repeats": repeats, **t, "speedup_vs_robomimic": own["median"],
+                "speedup_vs_robomimic_of_best": own["min"], "scaling_2_vs_1": scaling["median"],
+                "scaling_2_vs_1_of_best": scaling["min"]}
+    speedup = ratio(t["reference"], t["dtdata_1"])
     return {
         "file": files["mg"].name,
         "episodes": counts["dtdata"]["episodes"],

@@ -71,6 +71,23 @@ def _relabel_section(r: dict[str, Any]) -> str:
     ])
 
 
+def _relabel_small_section(r: dict[str, Any]) -> list[str]:
+    own, one, two = r["robomimic"], r["dtdata_1"], r["dtdata_2"]
+    return [
+        f"The same runs on a smaller generated Lift MG file ({r['episodes']} episodes, {r['states']} states), "
+        f"where start-up weighs more; {r['repeats']} alternating rounds:",
+        "",
+        "| run | seconds, median | best | states/s (median) | ratio |",
+        "|---|---|---|---|---|",
+        f"| robomimic's script, 1 process | {own['median']:.2f} | {own['min']:.2f} | {own['states_per_s']:,.0f} | |",
+        f"| dtdata, 1 worker | {one['median']:.2f} | {one['min']:.2f} | {one['states_per_s']:,.0f} | "
+        f"{r['speedup_vs_robomimic']:.1f}x ({r['speedup_vs_robomimic_of_best']:.1f}x) robomimic's script |",
+        f"| dtdata, 2 workers | {two['median']:.2f} | {two['min']:.2f} | {two['states_per_s']:,.0f} | "
+        f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
+        "",
+    ]
+
+
 def _replay_loop_lines(loop: dict[str, Any] | None) -> list[str]:
     if not loop:
         return []
@@ -95,6 +112,14 @@ def _targets(results: dict[str, Any]) -> str:
         ("training step, interleaved vs Hugging Face DT", train.get("ours-interleaved_vs_hf_speed"),
          train.get("ours-interleaved_vs_hf_speed_of_best"), 1.0),
     ]
+    small = results.get("relabel_small")
+    if small:  # the same two relabel targets on the smaller file
+        k = f" ({small['episodes']} demos)"
+        big = f" ({relabel['episodes']} demos)"
+        rows[:3] = [(name + big, *rest) for name, *rest in rows[:3]]
+        rows[3:3] = [(rows[0][0].replace(big, k), small["speedup_vs_robomimic"],
+                      small["speedup_vs_robomimic_of_best"], 10.0),
+                     (rows[2][0].replace(big, k), small["scaling_2_vs_1"], small["scaling_2_vs_1_of_best"], 1.7)]
     lines = ["Ratios of medians, and of minimums, over alternating rounds of both sides.", "",
              "| measure | ratio (median) | ratio (best) | target | |", "|---|---|---|---|---|"]
     for name, ratio, best, target in rows:
@@ -123,6 +148,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     parser.add_argument("--workdir", type=Path, default=Path("bench-out"))
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
+    parser.add_argument("--mg-small", type=int, default=120,
+                        help="MG episodes of the second, smaller relabel comparison (0: skip it)")
     parser.add_argument("--image-demos", type=int, default=120, help="MG episodes of the image-store benchmark (0: skip it)")
     parser.add_argument("--image-scale", type=int, default=4, help="the larger image store, as a multiple")
     parser.add_argument("--repeats", type=int, default=3, help="alternating rounds of each timed comparison")
@@ -140,6 +167,9 @@ def main() -> None:
     tiny = args.tiny
     results: dict[str, Any] = {}
     results["relabel"] = bench_relabel(args.workdir / "relabel", mg=3 if tiny else args.mg, repeats=n)
+    if args.mg_small > 0:  # the targets hold at both sizes: the smaller run has start-up weigh more
+        results["relabel_small"] = bench_relabel(args.workdir / "relabel-small", mg=2 if tiny else args.mg_small,
+                                                 repeats=n, full=False)
     from benchmarks.bench_convert import bench_convert
 
     results["convert"] = bench_convert([args.workdir / "relabel" / "data" / "lift_mg.hdf5"], args.workdir, repeats=n)
@@ -179,6 +209,7 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         "",
         _relabel_section(results["relabel"]),
         "",
+        *(_relabel_small_section(results["relabel_small"]) if "relabel_small" in results else []),
         "## Convert",
         "",
         "`dtdata convert` of the same MG file (store writes, manifest and commit included) beside a plain h5py",

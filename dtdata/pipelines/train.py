@@ -182,6 +182,9 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
     from dtdata.learn import distributed
     from dtdata.learn.trainer import resolve_device
 
+    from dtdata.sim import memory
+
+    memory.bound_allocator()  # the evaluation's env builds and resets would otherwise keep their peaks
     world = distributed.world_from_env()
     device = distributed.rank_device(resolve_device(config.device), world)
     stages = _Stages()
@@ -207,11 +210,27 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
     _write_run(run_dir, config, resolved, data, train_info, stages)
     evaluation = None
     if config.eval_episodes > 0:
+        # evaluation reads the run folder: the training arrays and the trained model go before its envs come
+        keep = _RunRecord(data.summary(), data.env_args)
+        del data, trained
+        memory.release()
         with stages.stage("evaluate") as note:
             evaluation = _evaluate(config, run_dir, progress)
             note["detail"] = f"{evaluation.successes}/{evaluation.episodes} succeeded"
-        _write_run(run_dir, config, resolved, data, train_info, stages)
+        _write_run(run_dir, config, resolved, keep, train_info, stages)
+        data = keep
     return TrainPipelineResult(run_dir, store.path, stages.done, data.summary(), train_info, evaluation, select)
+
+
+@dataclass(frozen=True)
+class _RunRecord:
+    """What run.json needs of the training data once the arrays are gone."""
+
+    summary_: dict[str, Any]
+    env_args: dict[str, Any]
+
+    def summary(self) -> dict[str, Any]:
+        return self.summary_
 
 
 def _prepare(config: TrainPipelineConfig, stages: _Stages, progress: Progress | None):
@@ -300,8 +319,8 @@ def _annotate_checkpoint(path: Path, data: TrainingData) -> None:
     os.replace(tmp, path)
 
 
-def _write_run(run_dir: Path, config: TrainPipelineConfig, resolved: dict[str, Any], data: TrainingData,
-               train_info: dict[str, Any], stages: _Stages) -> None:
+def _write_run(run_dir: Path, config: TrainPipelineConfig, resolved: dict[str, Any],
+               data: TrainingData | _RunRecord, train_info: dict[str, Any], stages: _Stages) -> None:
     import dtdata
 
     write_json_atomic(run_dir / RUN_FILE, {
