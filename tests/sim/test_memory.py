@@ -1,0 +1,70 @@
+"""dtdata.sim.memory: glibc hands freed large blocks back, and an env without its robot-only model steps the same."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dtdata.sim import env as E
+from dtdata.sim import memory
+
+# Frees one 16 MB block (glibc then raises its mmap threshold to 16 MB, unless held), then allocates 4 MB blocks
+# each followed by a 4 KB one (past the thread cache) that stays (so the heap cannot shrink from the top), frees the large ones and
+# prints how much of them is still resident.
+_FRAGMENT = """
+import ctypes, sys
+from dtdata.sim import memory
+if sys.argv[1] == "bound":
+    assert memory.bound_allocator()
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+def rss():
+    return int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1]) * 1024
+libc.free(libc.malloc(16 << 20))
+before = rss()
+big, small = [], []
+for _ in range(64):
+    p = libc.malloc(4 << 20)
+    ctypes.memset(p, 1, 4 << 20)
+    big.append(p)
+    small.append(libc.malloc(4096))
+for p in big:
+    libc.free(p)
+print((rss() - before) / (64 * (4 << 20)))
+"""
+
+
+def _kept(mode: str) -> float:
+    out = subprocess.run([sys.executable, "-c", _FRAGMENT, mode], capture_output=True, text=True, check=True)
+    return float(out.stdout)
+
+
+@pytest.mark.skipif(memory._libc() is None, reason="glibc only")
+def test_bound_allocator_hands_freed_large_blocks_back():
+    assert _kept("default") > 0.9  # glibc alone keeps them: the threshold rose after the first large free
+    assert _kept("bound") < 0.1
+
+
+def test_an_env_without_its_robot_model_steps_as_before():
+    args = E.default_env_args("lift", reward_shaping=True)
+    kept, dropped = E.make_env(args, seed=1), E.make_env(args, seed=1)
+    memory.drop_robot_models(dropped)
+    assert dropped.robots[0].robot_model.mujoco_model is None
+    assert kept.robots[0].robot_model.mujoco_model is not None
+    rng = np.random.default_rng(0)
+    kept.reset()
+    dropped.reset()
+    memory.drop_robot_models(dropped)  # the hard reset compiled it again
+    for _ in range(10):
+        action = rng.uniform(-1, 1, 7)
+        a, ra, _, _ = kept.step(action)
+        b, rb, _, _ = dropped.step(action)
+        assert ra == rb
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    np.testing.assert_array_equal(E.get_state(kept), E.get_state(dropped))
