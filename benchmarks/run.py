@@ -65,9 +65,12 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "fidelity observations from cached MuJoCo ids after MuJoCo's kinematics and collision detection only;",
         "tests hold them equal to robosuite's reward(), _check_success() and observables bit for bit. A task",
         "without one (Can) goes through robosuite. What is left: per episode, the one env.step that produces the",
-        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~2.5 s of process start and env",
-        "build, which also caps the 2-worker gain: the workers are forked after it, and the driver shares the two",
-        "cores with them. `--no-fidelity` skips the observation comparison.",
+        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~3 s that one process must pay",
+        "before its first episode and that a second worker cannot share: Python and the store (~0.5 s), importing",
+        "robosuite (~0.5 s), building its env (~1.7 s: MuJoCo's first compile of the meshes ~1 s, numba's first",
+        "load ~0.6 s), and per worker the first recorded model (~0.35 s). The workers are forked after the env",
+        "build; it caps the 2-worker gain at about (S + R) / (S + R/2) for start-up S and replay R.",
+        "`--no-fidelity` skips the observation comparison.",
     ])
 
 
