@@ -181,10 +181,9 @@ class _Stages:
 def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainPipelineResult:
     from dtdata.learn import distributed
     from dtdata.learn.trainer import resolve_device
-
     from dtdata.sim import memory
 
-    memory.bound_allocator()  # the evaluation's env builds and resets would otherwise keep their peaks
+    memory.cap_arenas()  # before the stages start their thread pools
     world = distributed.world_from_env()
     device = distributed.rank_device(resolve_device(config.device), world)
     stages = _Stages()
@@ -214,6 +213,7 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
         keep = _RunRecord(data.summary(), data.env_args)
         del data, trained
         memory.release()
+        memory.hold_mmap_threshold()  # the env builds and resets would otherwise keep their peaks
         with stages.stage("evaluate") as note:
             evaluation = _evaluate(config, run_dir, progress)
             note["detail"] = f"{evaluation.successes}/{evaluation.episodes} succeeded"

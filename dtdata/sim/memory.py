@@ -4,8 +4,9 @@ Compiling a robosuite model (meshes, convex hulls, textures) allocates a few hun
 blocks that glibc's malloc keeps after they are freed: once its mmap threshold has risen (it does so by itself
 after the first large free), every later model compile (robosuite compiles the model again on each hard
 reset) lands on the heap and stays there, and every thread that allocated keeps an arena of its own.
-`bound_allocator` fixes the threshold at glibc's default (large blocks are mapped and handed back when freed)
-and caps the arenas; `release` hands back what is free now. Both do nothing where glibc is not the allocator.
+`hold_mmap_threshold` fixes the threshold at glibc's default (large blocks are mapped and handed back when
+freed), `cap_arenas` caps the arenas; `release` hands back what is free now. Where glibc is not the allocator,
+they do nothing.
 """
 
 from __future__ import annotations
@@ -13,13 +14,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
-import logging
 import sys
 from functools import cache
 
-log = logging.getLogger(__name__)
-
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8
+_M_MMAP_THRESHOLD, _M_ARENA_MAX = -3, -8  # mallopt parameters (malloc.h)
 MMAP_THRESHOLD = 128 * 1024  # glibc's initial value, kept from rising
 ARENA_MAX = 2
 
@@ -36,14 +34,23 @@ def _libc() -> ctypes.CDLL | None:
 
 
 @cache
-def bound_allocator() -> bool:
-    """Keep glibc's mmap threshold at 128 KiB and at most ARENA_MAX arenas, for the rest of the process."""
+def cap_arenas() -> bool:
+    """At most ARENA_MAX malloc arenas for the threads started from now on (call it before they start)."""
     libc = _libc()
-    if libc is None:
-        return False
-    ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(libc.mallopt(_M_ARENA_MAX, ARENA_MAX))
-    log.debug("malloc: mmap threshold %d, arenas <= %d (%s)", MMAP_THRESHOLD, ARENA_MAX, ok)
-    return ok
+    return libc is not None and bool(libc.mallopt(_M_ARENA_MAX, ARENA_MAX))
+
+
+@cache
+def hold_mmap_threshold() -> bool:
+    """Keep glibc's mmap threshold at 128 KiB from now on: every larger block is mapped, and handed back when
+    freed. (Each such allocation then costs a system call: for env builds and resets, not for training.)"""
+    libc = _libc()
+    return libc is not None and bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD))
+
+
+def bound_allocator() -> bool:
+    """Both: at most ARENA_MAX arenas and the mmap threshold held, for the rest of the process."""
+    return cap_arenas() & hold_mmap_threshold()
 
 
 def release() -> None:
