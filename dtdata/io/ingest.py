@@ -23,7 +23,7 @@ from dtdata import schemas as S
 from dtdata.errors import InputError
 from dtdata.io import robomimic as rm
 from dtdata.io.atomic import write_table_atomic
-from dtdata.io.layout import GroupWriter, to_blob
+from dtdata.io.layout import FRAMES_CODEC, GroupWriter, to_blob
 from dtdata.io.manifest import FileEntry
 from dtdata.io.store import Transaction, to_arrow
 from dtdata.progress import Progress
@@ -183,7 +183,8 @@ class _Writers:
         self.heavy = [c for c, s in specs.items() if S.is_heavy(s.dtype, s.shape)]
         schema = _schema(specs)
         self.light_names = [n for n in schema.names if n not in self.heavy]
-        bounds = {"max_bytes": row_group_bytes, "max_rows": batch_rows}
+        # each part written by a thread of its own while the next episodes are read
+        bounds = {"max_bytes": row_group_bytes, "max_rows": batch_rows, "background": True}
         self.light = GroupWriter(txn.path_for(part), pa.schema([schema.field(n) for n in self.light_names]),
                                  **bounds)
         self.frames = None
@@ -192,8 +193,9 @@ class _Writers:
             fields = [schema.field(n) for n in S.STEP_KEY_COLUMNS]
             fields += [pa.field(c, pa.binary(self.nbytes[c])) for c in self.heavy]
             # frames: one binary value per step; no dictionary pages or statistics (pixels do not repeat by row)
+            codecs = {**{c: "zstd" for c in S.STEP_KEY_COLUMNS}, **{c: FRAMES_CODEC for c in self.heavy}}
             self.frames = GroupWriter(txn.path_for(S.frames_part_path(part)), pa.schema(fields), **bounds,
-                                      use_dictionary=False, write_statistics=False)
+                                      compression=codecs, use_dictionary=False, write_statistics=False)
 
     def add(self, table: pa.Table) -> None:
         self.light.add(table.select(self.light_names))

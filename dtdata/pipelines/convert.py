@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import re
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,7 +95,10 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
         for path in config.files:
             path = Path(path)
             t0 = time.perf_counter()
-            sha = file_sha256(path) if path.is_file() else None  # else the reader names what is wrong
+            # the content hash decides a skip only when the store holds a file of this name; otherwise it is
+            # computed beside the conversion (hashing releases the GIL) and recorded after it
+            hashing = _hash_beside(path) if path.is_file() and (config.force or not _named(store, path)) else None
+            sha = None if hashing is not None or not path.is_file() else file_sha256(path)  # else the reader says
             same = None if config.force or sha is None else _unchanged(store, path, sha)
             if same is not None:
                 log.info("%s is in the store unchanged (sha256 %s): skipped", path.name, sha[:12])
@@ -110,6 +114,8 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
                     )
                 added = add_robomimic_file(txn, reader, source, sha256=sha, batch_rows=config.batch_rows,
                                            row_group_bytes=config.row_group_bytes, progress=progress)
+                if hashing is not None:
+                    txn.set_file_sha256(added.task, added.name, hashing.result())
                 summaries.append(FileSummary(added.name, added.task, added.source, added.episodes, added.steps,
                                              added.bytes_read, time.perf_counter() - t0, added.replaced))
         if all(s.skipped for s in summaries):
@@ -117,6 +123,19 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
         txn.stamp_converted()
         txn.commit()
     return ConvertResult(store=store.path, files=summaries)
+
+
+def _named(store: Store, path: Path) -> bool:
+    return any(store.meta(task).file(path.name) is not None for task in store.tasks)
+
+
+def _hash_beside(path: Path) -> Future[str]:
+    """file_sha256 of `path` in a thread of its own (it holds only its read buffer)."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="dtdata-sha256")
+    try:
+        return pool.submit(file_sha256, path)
+    finally:
+        pool.shutdown(wait=False)
 
 
 def _unchanged(store: Store, path: Path, sha: str) -> FileEntry | None:

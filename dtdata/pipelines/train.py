@@ -69,7 +69,9 @@ class TrainPipelineResult:
 def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainPipelineResult:
     from dtdata.learn import distributed
     from dtdata.learn.trainer import resolve_device
+    from dtdata.sim import memory
 
+    memory.cap_arenas()  # before the stages start their thread pools
     world = distributed.world_from_env()
     device = distributed.rank_device(resolve_device(config.device), world)
     stages = StageLog()
@@ -95,11 +97,28 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
     _write_run(run_dir, config, resolved, data, train_info, stages)
     evaluation = None
     if config.eval_episodes > 0:
+        # evaluation reads the run folder: the training arrays and the trained model go before its envs come
+        keep = _RunRecord(data.summary(), data.env_args)
+        del data, trained
+        memory.release()
+        memory.hold_mmap_threshold()  # the env builds and resets would otherwise keep their peaks
         with stages.stage("evaluate") as note:
             evaluation = _evaluate(config, run_dir, progress)
             note["detail"] = f"{evaluation.successes}/{evaluation.episodes} succeeded"
-        _write_run(run_dir, config, resolved, data, train_info, stages)
+        _write_run(run_dir, config, resolved, keep, train_info, stages)
+        data = keep
     return TrainPipelineResult(run_dir, store.path, stages.done, data.summary(), train_info, evaluation, select)
+
+
+@dataclass(frozen=True)
+class _RunRecord:
+    """What run.json needs of the training data once the arrays are gone."""
+
+    summary_: dict[str, Any]
+    env_args: dict[str, Any]
+
+    def summary(self) -> dict[str, Any]:
+        return self.summary_
 
 
 def _prepare(config: TrainPipelineConfig, stages: StageLog,
@@ -197,8 +216,8 @@ def _annotate_checkpoint(path: Path, data: TrainingData) -> None:
         torch.save(payload, tmp)
 
 
-def _write_run(run_dir: Path, config: TrainPipelineConfig, resolved: dict[str, Any], data: TrainingData,
-               train_info: dict[str, Any], stages: StageLog) -> None:
+def _write_run(run_dir: Path, config: TrainPipelineConfig, resolved: dict[str, Any],
+               data: TrainingData | _RunRecord, train_info: dict[str, Any], stages: StageLog) -> None:
     import dtdata
 
     RunRecord(name=run_dir.name, model=config.model, config=config.to_dict(), resolved=resolved,
