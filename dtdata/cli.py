@@ -214,6 +214,47 @@ def relabel(
         "recorded reward disagrees", "recorded done disagrees"], rows))
 
 
+# --- obs ----------------------------------------------------------------------------------------------------
+
+
+@app.command()
+def obs(
+    store: Annotated[Path, typer.Argument(help="Store folder.")],
+    keys: Annotated[str, typer.Option(help="low-dim (every low-dim key robomimic records), none, or KEY,...")] = "low-dim",
+    cameras: Annotated[str | None, typer.Option(help="Cameras to render, e.g. agentview,robot0_eye_in_hand.")] = None,
+    size: Annotated[int, typer.Option(help="Frame height and width in pixels.")] = 84,
+    mode: Annotated[str, typer.Option(
+        help="robomimic (dataset_states_to_obs.py's single-pass reads) or fresh (every value of its own state).")] = "robomimic",
+    next_obs: Annotated[bool, typer.Option("--next-obs", help="Also write next_obs.<key> (the observation of s_{t+1}).")] = False,
+    workers: Annotated[int, typer.Option(help="Worker processes, one env (and renderer) each.")] = 1,
+    engine: Annotated[str, typer.Option(help="local (process pool) or ray (a Ray cluster; needs the ray extra).")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address for --engine ray.")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Compute observations (low-dim keys, camera frames) from the recorded states by replay, as robomimic's
+    dataset_states_to_obs.py does."""
+    from dtdata.pipelines import obs as pipeline
+
+    def go():
+        config = pipeline.ObsConfig(store, pipeline.parse_keys(keys), pipeline.parse_cameras(cameras), size, mode,
+                                    next_obs, workers, engine, address)
+        with _progress(not as_json) as progress:
+            return pipeline.run(config, progress)
+
+    result = _call(go)
+    if as_json:
+        _print_json({"store": str(result.store), "tasks": [
+            {**t.__dict__, "states_per_s": t.states_per_s} for t in result.tasks]})
+        return
+    rows = [[t.task, t.episodes, t.states, f"{t.states_per_s:,.1f}", len(t.columns), t.renderer or "-",
+             len(t.blank_frames)] for t in result.tasks]
+    out.print(_table(f"observations in {result.store}", [
+        "task", "episodes", "states", "states/s", "columns", "renderer", "blank frames"], rows))
+    for t in result.tasks:
+        for b in t.blank_frames[:10]:
+            out.print(f"blank frame: {b['file']}: {b['demo']}: {b['column']} step {b['step']}")
+
+
 # --- info / validate ----------------------------------------------------------------------------------------
 
 

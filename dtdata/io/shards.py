@@ -39,8 +39,8 @@ class ShardSet:
         pq.write_table(table, tmp, compression="zstd")
         os.replace(tmp, self._path(shard_id))
 
-    def read(self, shard_id: str) -> tuple[pa.Table, dict[str, Any]]:
-        table = pq.read_table(self._path(shard_id))
+    def read(self, shard_id: str, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
+        table = pq.read_table(self._path(shard_id), columns=columns)
         meta = json.loads((table.schema.metadata or {}).get(_META, b"{}"))
         return table.replace_schema_metadata(None), meta
 

@@ -1,0 +1,327 @@
+"""`dtdata obs`: observations from recorded states by replay, as robomimic's dataset_states_to_obs.py makes them.
+
+Adds or replaces `obs.<key>` (and with `next_obs`, `next_obs.<key>`) steps columns: low-dim keys in the steps
+parts, camera frames (`<camera>_image`, uint8 [H, W, 3], row 0 the top of the picture) in the frames parts.
+Works as relabel does (its shards, resume after a lost worker, one transaction, progress): per-episode work on
+an engine, each finished shard kept on disk, one deterministic aggregate step at the end. The manifest records
+what was extracted (`tasks.<task>.obs`: semantics, keys, cameras, size, orientation, renderer).
+
+Checks on what it writes: every episode of the input comes back, row for row; a frame whose pixels are all
+equal (a black render) is reported by episode and step.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dtdata import schemas as S
+from dtdata.engines import ENGINES
+from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError, StoreError
+from dtdata.io.frames import write_frames_part
+from dtdata.io.layout import frames_columns, to_blob
+from dtdata.io.shards import ShardSet
+from dtdata.io.store import Store, Transaction, to_arrow
+from dtdata.pipelines.relabel import Shard, _plan_shards, _shard_inputs
+from dtdata.sim.observe import ORIENTATION, EpisodeObs, EpisodeStates, ObsRequest
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]
+MODES = ("robomimic", "fresh")
+LOW_DIM = "low-dim"
+
+
+@dataclass(frozen=True)
+class ObsConfig:
+    store: Path
+    keys: tuple[str, ...] | None = None  # None: every low-dim key robomimic records; (): none
+    cameras: tuple[str, ...] = ()
+    size: int = 84
+    mode: str = "robomimic"
+    next_obs: bool = False
+    workers: int = 1
+    engine: str = "local"
+    address: str | None = None
+    tasks: tuple[str, ...] | None = None
+    shard_episodes: int = 16  # episodes per resumable shard
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if not 8 <= self.size <= 2048:
+            raise ConfigError(f"--size must be in [8, 2048], got {self.size}")
+        if self.keys == () and not self.cameras:
+            raise ConfigError("nothing to extract: --keys none and no --cameras")
+        for name, values in (("--keys", self.keys or ()), ("--cameras", self.cameras)):
+            if len(set(values)) != len(values):
+                raise ConfigError(f"{name} names a value twice")
+        if any(k.endswith("_image") for k in self.keys or ()):
+            raise ConfigError("--keys takes low-dim keys; camera frames come from --cameras")
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.shard_episodes < 1:
+            raise ConfigError(f"shard_episodes must be >= 1, got {self.shard_episodes}")
+
+    def request(self, next_obs: bool) -> ObsRequest:
+        return ObsRequest(self.keys, self.cameras, self.size, self.mode, next_obs)
+
+
+@dataclass(frozen=True)
+class TaskObs:
+    task: str
+    episodes: int
+    states: int
+    seconds: float
+    columns: list[str]
+    resumed_shards: int = 0
+    renderer: str | None = None
+    blank_frames: list[dict[str, Any]] = field(default_factory=list)  # file, demo, episode, column, step
+
+    @property
+    def states_per_s(self) -> float:
+        return self.states / self.seconds if self.seconds else 0.0
+
+
+@dataclass(frozen=True)
+class ObsResult:
+    store: Path
+    tasks: list[TaskObs]
+
+
+def parse_keys(spec: str) -> tuple[str, ...] | None:
+    """`low-dim` (every low-dim key: None), `none` (()), or a comma-separated list of keys."""
+    if spec.strip() == LOW_DIM:
+        return None
+    if spec.strip() == "none":
+        return ()
+    keys = tuple(s.strip() for s in spec.split(",") if s.strip())
+    if not keys:
+        raise ConfigError("--keys is empty (low-dim, none, or KEY,...)")
+    return keys
+
+
+def parse_cameras(spec: str | None) -> tuple[str, ...]:
+    return tuple(s.strip() for s in (spec or "").split(",") if s.strip())
+
+
+def run(config: ObsConfig, progress: Progress | None = None) -> ObsResult:
+    store = Store.open(config.store)
+    tasks = list(config.tasks) if config.tasks else store.tasks
+    summaries, shard_sets = [], []
+    with store.transaction("obs") as txn:
+        for task in tasks:
+            summary, shards = _observe_task(store, txn, task, config, progress)
+            summaries.append(summary)
+            shard_sets.append(shards)
+        txn.commit()
+    for shards in shard_sets:  # committed: the partial results have served their purpose
+        shards.clear()
+    return ObsResult(store.path, summaries)
+
+
+def _observe_task(store: Store, txn: Transaction, task: str, config: ObsConfig,
+                  progress: Progress | None) -> tuple[TaskObs, ShardSet]:
+    tm = store.task(task)
+    eps = store.episodes(task, ["episode", "source_file", "demo", "length", "model_sha256"])
+    files = store.files(task)
+    txn.reads(task, files=[f["part"] for f in files] + [f["frames"]["part"] for f in files if f.get("frames")])
+    _check_inputs(store, task, eps)
+    names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
+    # a store holding next_obs keeps it consistent with the obs it gets
+    request = config.request(config.next_obs or any(c.startswith("next_obs.") for c in tm["columns"]))
+    t0 = time.perf_counter()
+    shards = ShardSet(store.path, "obs", _shard_key(store, task, config, request))
+    resumed = shards.count()
+    plans = [(entry, _plan_shards(store, entry, config.shard_episodes)) for entry in files]
+    todo = [(entry, sh) for entry, plan in plans for sh in plan if not shards.done(sh.id)]
+    done = eps.height - sum(len(sh.episodes) for _, sh in todo)
+    renderer = _prepare(tm, todo, config, request)
+    shas = dict(eps.select("episode", "model_sha256").iter_rows())
+    results = _observe_all(store, task, todo, config, request, shas)
+    for entry, sh in todo:
+        try:
+            batch = [next(results) for _ in sh.episodes]
+        except DtdataError as exc:
+            file, demo = names.get(exc.episode, (entry["name"], None)) if isinstance(exc.episode, int) \
+                else (entry["name"], None)
+            raise type(exc)(exc.message, file=file, episode=demo, field=exc.field) from exc
+        shards.write(sh.id, *_shard_result(batch, sh))
+        done += len(sh.episodes)
+        if progress:
+            progress(f"obs {task}", done, eps.height)
+    columns, blanks = _aggregate(store, txn, task, plans, shards, names)
+    _record(txn, task, request, columns, renderer)
+    return TaskObs(task, eps.height, int(eps["length"].sum()), time.perf_counter() - t0, sorted(columns),
+                   resumed, renderer, blanks), shards
+
+
+def _check_inputs(store: Store, task: str, eps) -> None:
+    for entry in store.files(task):
+        names = pq.read_schema(store.resolve(entry["part"])).names
+        for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
+            if col not in names:
+                raise InputError("missing dataset: observations are computed from the recorded states",
+                                 file=entry["name"], field=ds)
+    missing = eps.filter(eps["model_sha256"].is_null())
+    if missing.height:
+        row = missing.row(0, named=True)
+        raise InputError("missing attribute: replay needs the recorded model", file=row["source_file"],
+                         episode=row["demo"], field="model_file")
+
+
+def _shard_key(store: Store, task: str, config: ObsConfig, request: ObsRequest) -> dict[str, Any]:
+    """Everything a shard's contents depend on: change any of it and old shards are not reused."""
+    files = [(f["name"], f["part"], f["episodes"], f["steps"]) for f in store.files(task)]
+    return {"task": task, "request": request.__dict__, "files": files, "shard_episodes": config.shard_episodes,
+            "converted_at": store.manifest["provenance"].get("converted_at")}
+
+
+def _prepare(tm: dict[str, Any], todo: list[tuple[dict[str, Any], Shard]], config: ObsConfig,
+             request: ObsRequest) -> str | None:
+    """Usage errors (unknown keys or cameras) before any work, and the renderer; builds the env here where
+    workers can inherit it (low-dim only: a forked process must not inherit a GL context)."""
+    from dtdata.sim import observe as O
+
+    renderer = O.render_backend() if config.cameras else None
+    if config.engine != "local":
+        return renderer
+    for entry in {e["source"]: e for e, _ in todo}.values():
+        env_args = tm["sources"][entry["source"]]["env_args"]
+        try:
+            if not config.cameras or config.workers == 1:
+                O.prewarm(env_args, request)
+            else:  # the workers render; here only the names are checked
+                O.Observer(env_args, request, render=False)
+        except DtdataError as exc:
+            if exc.field in ("--keys", "--cameras"):
+                raise ConfigError(exc.message, field=exc.field) from exc
+            raise SimulationError(exc.message, file=entry["name"], field=exc.field) from exc
+    return renderer
+
+
+def _observe_all(store: Store, task: str, todo: list[tuple[dict[str, Any], Shard]], config: ObsConfig,
+                 request: ObsRequest, shas: dict[int, str]) -> Iterator[EpisodeObs]:
+    from dtdata.engines import get_engine
+    from dtdata.sim.observe import observe_in_worker
+
+    engine = get_engine(config.engine, workers=config.workers, address=config.address,
+                        inherit=config.workers > 1 and not config.cameras)
+    sources = store.task(task)["sources"]
+    env_of = {sh.id: sources[entry["source"]]["env_args"] for entry, sh in todo}
+    inputs = _shard_inputs(store, task, [sh for _, sh in todo], shas)
+    items = ((env_of[sh.id], EpisodeStates(ep.episode, ep.model_xml, ep.states, ep.actions)) for sh, ep in inputs)
+    yield from engine.map(observe_in_worker, items, args=(request,))
+
+
+def _shard_result(batch: list[EpisodeObs], sh: Shard) -> tuple[pa.Table, dict[str, Any]]:
+    """One shard's rows: `episode`, `step`, low-dim columns as fixed-size lists, frames as fixed-size binary;
+    the meta holds each column's spec and the blank frames."""
+    n = [next(iter(r.obs.values())).shape[0] for r in batch]
+    cols: dict[str, pa.Array] = {
+        S.EPISODE: pa.array(np.repeat([r.episode for r in batch], n).astype(np.int64)),
+        S.STEP: pa.array(np.concatenate([np.arange(k, dtype=np.int32) for k in n])),
+    }
+    specs: dict[str, dict[str, Any]] = {}
+    for group in ("obs", "next_obs"):
+        for key in getattr(batch[0], group):
+            arr = np.concatenate([getattr(r, group)[key] for r in batch])
+            spec = S.ColumnSpec(f"{group}.{key}", f"{group}/{key}", arr.dtype.str, tuple(arr.shape[1:]))
+            flat = to_arrow(arr, spec.width)
+            cols[spec.column] = to_blob(flat, arr[0].nbytes) if S.is_heavy(spec.dtype, spec.shape) else flat
+            specs[spec.column] = spec.to_dict()
+    blank = [{"episode": r.episode, "column": f"{g}.{k}", "step": t} for r in batch for g, k, t in r.blank]
+    return pa.table(cols), {"specs": specs, "blank": blank, "shard": sh.id}
+
+
+def _aggregate(store: Store, txn: Transaction, task: str, plans: list[tuple[dict[str, Any], list[Shard]]],
+               shards: ShardSet, names: dict[int, tuple[str, str]]) -> tuple[dict[str, dict], list[dict]]:
+    """Commit every shard into its file's parts, in plan order; checks that each part gets all its rows."""
+    specs: dict[str, dict] = {}
+    blanks: list[dict] = []
+    for entry, plan in plans:
+        for sh in plan:  # the specs and the blank frames, from the shards' metadata alone
+            meta = shards.read(sh.id, columns=[S.EPISODE])[1]
+            specs.update(meta["specs"])
+            blanks += meta["blank"]
+        heavy = [c for c, d in specs.items() if S.is_heavy(d["dtype"], tuple(d["shape"]))]
+        light = [c for c in specs if c not in heavy]
+        merged = pa.concat_tables([shards.read(sh.id, columns=[S.EPISODE, *light])[0] for sh in plan])
+        want = pq.read_table(store.resolve(entry["part"]), columns=[S.EPISODE])[S.EPISODE]
+        if not merged[S.EPISODE].equals(want):
+            missing = sorted(set(want.to_pylist()) - set(merged[S.EPISODE].to_pylist()))
+            raise StoreError(f"observations cover {merged.num_rows} of the file's {len(want)} rows "
+                             f"(episodes missing: {missing[:5]})", file=entry["name"], field="obs")
+        if light:
+            txn.set_step_columns(entry["part"], {c: merged[c] for c in light})
+        if heavy:
+            _write_heavy(store, txn, task, entry, plan, shards, heavy)
+    for b in blanks:
+        b["file"], b["demo"] = names[b["episode"]]
+        log.warning("%s: %s: %s: frame at step %d has every pixel equal", b["file"], b["demo"], b["column"], b["step"])
+    return specs, blanks
+
+
+def _write_heavy(store: Store, txn: Transaction, task: str, entry: dict[str, Any], plan: list[Shard],
+                 shards: ShardSet, heavy: list[str]) -> None:
+    had = frames_columns(entry)
+    keep = [c for c in had if c not in heavy]
+    old = store.resolve(entry["frames"]["part"]) if had else None
+    rel = entry["frames"]["part"] if had else S.frames_part_path(entry["part"])
+    tables = (shards.read(sh.id, columns=[*S.STEP_KEY_COLUMNS, *heavy])[0] for sh in plan)
+    columns = write_frames_part(txn, rel, old, keep, tables)
+    _file_entry(txn, task, entry["name"])["frames"] = {"part": rel, "columns": columns}
+
+
+def _file_entry(txn: Transaction, task: str, name: str) -> dict[str, Any]:
+    return next(f for f in txn.manifest["tasks"][task]["files"] if f["name"] == name)
+
+
+def _record(txn: Transaction, task: str, request: ObsRequest, specs: dict[str, dict], renderer: str | None) -> None:
+    """The manifest's side of the change: column specs, the store format, what was extracted and how."""
+    import mujoco
+    import robosuite
+
+    import dtdata
+
+    tm = txn.manifest["tasks"][task]
+    tm["columns"].update(specs)
+    if any(S.is_heavy(d["dtype"], tuple(d["shape"])) for d in specs.values()):
+        txn.manifest["format_version"] = S.FORMAT_VERSION
+    keys = sorted({c.split(".", 1)[1] for c in specs if not c.endswith("_image")})
+    tm["obs"] = {"mode": request.mode, "keys": keys, "cameras": list(request.cameras), "size": request.size,
+                 "next_obs": request.next_obs, "image_orientation": ORIENTATION if request.cameras else None,
+                 "renderer": renderer, "dtdata": dtdata.__version__, "robosuite": robosuite.__version__,
+                 "mujoco": mujoco.__version__}
+    _update_fidelity(txn, task, request, keys)
+
+
+def _update_fidelity(txn: Transaction, task: str, config: ObsRequest, keys: list[str]) -> None:
+    """The episodes' recorded observation semantics (relabel's `fidelity.obs_mode`, which evaluation follows)
+    now are the extracted ones; the replaced keys' recorded-vs-replay errors are zero by construction."""
+    from dtdata.pipelines.relabel import FIDELITY_PREFIX
+    from dtdata.sim.replay import FIDELITY_KEYS
+
+    if not set(FIDELITY_KEYS) & set(keys):
+        return
+    eps = pq.read_table(txn.current(f"{task}/{S.EPISODES_FILE}"))
+    n = eps.num_rows
+    cols: dict[str, pa.Array] = {S.EPISODE: eps[S.EPISODE], FIDELITY_PREFIX + "obs_mode": pa.array([config.mode] * n)}
+    for key in set(FIDELITY_KEYS) & set(keys):
+        if FIDELITY_PREFIX + f"obs_err.{key}" in eps.column_names:
+            cols[FIDELITY_PREFIX + f"obs_err.{key}"] = pa.array(np.zeros(n))
+    if config.mode == "fresh" and FIDELITY_PREFIX + "obs_lag" in eps.column_names:
+        cols[FIDELITY_PREFIX + "obs_lag"] = pa.array(np.zeros(n))
+    if FIDELITY_PREFIX + "diverged" in eps.column_names:
+        cols[FIDELITY_PREFIX + "diverged"] = pa.array(np.zeros(n, dtype=bool))
+    txn.set_episode_columns(task, pa.table(cols))
