@@ -298,11 +298,13 @@ def _record(txn: Transaction, task: str, request: ObsRequest, specs: dict[str, d
     tm["columns"].update(specs)
     if any(S.is_heavy(d["dtype"], tuple(d["shape"])) for d in specs.values()):
         txn.manifest["format_version"] = S.FORMAT_VERSION
+    how = {"mode": request.mode, "dtdata": dtdata.__version__, "robosuite": robosuite.__version__,
+           "mujoco": mujoco.__version__}
+    record = tm.setdefault("obs", {"image_orientation": ORIENTATION, "columns": {}})
+    for col, spec in specs.items():  # columns extracted earlier and not replaced keep their own record
+        image = len(spec["shape"]) == 3
+        record["columns"][col] = {**how, "renderer": renderer} if image else how
     keys = sorted({c.split(".", 1)[1] for c in specs if not c.endswith("_image")})
-    tm["obs"] = {"mode": request.mode, "keys": keys, "cameras": list(request.cameras), "size": request.size,
-                 "next_obs": request.next_obs, "image_orientation": ORIENTATION if request.cameras else None,
-                 "renderer": renderer, "dtdata": dtdata.__version__, "robosuite": robosuite.__version__,
-                 "mujoco": mujoco.__version__}
     _update_fidelity(txn, task, request, keys)
 
 
