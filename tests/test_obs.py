@@ -137,34 +137,39 @@ def test_images_equal_robomimic(generated, tmp_path):
 
 
 def test_fresh_mode_on_can_gives_two_pass_values(tmp_path):
-    """Can's object-to-eef sensors read the can pose before it is updated: robomimic's single pass lags,
-    two passes of robosuite's own observables give the current state's values, and so does --mode fresh."""
+    """Can's object-to-eef sensors read the can pose before it is updated: robomimic's single pass lags (and
+    --mode robomimic lags as it does, bit for bit), two passes of robosuite's own observables give the current
+    state's values, and so does --mode fresh."""
     import robosuite  # noqa: F401  (robosuite's own observables are the oracle here)
 
     from dtdata.pipelines.generate import GenerateConfig
     from dtdata.pipelines.generate import run as generate
     from dtdata.sim import env as E
 
-    files = generate(GenerateConfig(out_dir=tmp_path / "gen", task="can", ph=1, mh=0, mg=0, seed=0)).files
+    files = generate(GenerateConfig(out_dir=tmp_path / "gen", task="can", ph=2, mh=0, mg=0, seed=0)).files
     raw = states_only(files["ph"], tmp_path / "raw.hdf5", steps=40)
     store = _store_of(raw, tmp_path / "store")
     _cli("obs", store, "--mode", "fresh", "--keys", "object")
     fresh = _column(store, "can", "obs.object")
     _cli("obs", store, "--keys", "object")
     single = _column(store, "can", "obs.object")
+    want = []
     with h5py.File(raw, "r") as f:
         env = E.make_env(json.loads(f["data"].attrs["env_args"]))
-        E.restore_model(env, f["data/demo_0"].attrs["model_file"])
-        want = []
-        for state in f["data/demo_0/states"][()]:
-            env.sim.set_state_from_flattened(state)
-            env.sim.forward()
-            env._get_observations(force_update=True)
-            want.append(env._get_observations(force_update=True)["object-state"])
+        for demo in ("demo_0", "demo_1"):
+            E.restore_model(env, f["data"][demo].attrs["model_file"])
+            for state in f["data"][demo]["states"][()]:
+                env.sim.set_state_from_flattened(state)
+                env.sim.forward()
+                env._get_observations(force_update=True)
+                want.append(env._get_observations(force_update=True)["object-state"])
     assert np.array_equal(fresh, np.array(want))
+    with h5py.File(robomimic_extract(raw, "rm_can.hdf5"), "r") as f:  # the second demo's model is patched in
+        theirs = np.concatenate([f["data"][d]["obs/object"][()] for d in ("demo_0", "demo_1")])
+    assert theirs.tobytes() == single.tobytes()
     assert np.abs(single - fresh).max() > 1e-3  # the modes do differ on Can
     assert S.ColumnSpec.from_dict(Store.open(store).task("can")["columns"]["obs.object"]).shape == (14,)
-    assert Store.open(store).episodes("can")["fidelity.obs_mode"].to_list() == ["robomimic"]
+    assert Store.open(store).episodes("can")["fidelity.obs_mode"].to_list() == ["robomimic"] * 2
 
 
 def _column(store: Path, task: str, column: str) -> np.ndarray:
