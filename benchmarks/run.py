@@ -108,6 +108,14 @@ def _targets(results: dict[str, Any]) -> str:
         rate = loop["fast"]["states_per_s"]
         lines.append(f"| relabel replay loop, states/s on one core | {rate:,.0f} | {loop['fast']['states_per_s_best']:,.0f} "
                      f"| 8,000 | {'met' if rate >= 8000 else 'missed'} |")
+    if "obs" in results:
+        low, image = results["obs"]["low_dim"], results["obs"]["image"]
+        for name, w, key, target in (
+                ("obs low-dim, 1 worker vs robomimic's dataset_states_to_obs.py", low, "speedup_vs_robomimic", 10.0),
+                ("obs two 84x84 cameras, 1 worker vs robomimic's (per core)", image, "speedup_vs_robomimic", 2.0),
+                ("obs two 84x84 cameras, 2 workers vs 1", image, "scaling_2_vs_1", 1.7)):
+            lines.append(f"| {name} | {w[key]:.2f}x | {w[key + '_of_best']:.2f}x | {target:g}x | "
+                         f"{'met' if w[key] >= target else 'missed'} |")
     pct = sampler["sampler_pct_of_train_step"]
     lines.append(f"| sampler share of a training step | {pct:.2f}% | | < 5% | {'met' if pct < 5 else 'missed'} |")
     if "inspect" in results:
@@ -125,6 +133,8 @@ def main() -> None:
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
     parser.add_argument("--image-demos", type=int, default=120, help="MG episodes of the image-store benchmark (0: skip it)")
     parser.add_argument("--image-scale", type=int, default=4, help="the larger image store, as a multiple")
+    parser.add_argument("--obs-mg", type=int, default=60, help="MG demos of the low-dim obs benchmark (0: skip obs)")
+    parser.add_argument("--obs-image-demos", type=int, default=6, help="PH demos of the two-camera obs benchmark")
     parser.add_argument("--repeats", type=int, default=3, help="alternating rounds of each timed comparison")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes: check that the benchmarks run")
     parser.add_argument("--from-results", type=Path, help="rewrite the report from a results.json, measuring nothing")
@@ -148,6 +158,11 @@ def main() -> None:
 
         results["images"] = bench_images(args.workdir / "images", 2 if tiny else args.image_demos,
                                          2 if tiny else args.image_scale)
+    if args.obs_mg > 0:
+        from benchmarks.bench_obs import bench_obs
+
+        results["obs"] = bench_obs(args.workdir / "obs", mg=3 if tiny else args.obs_mg,
+                                   image_demos=1 if tiny else args.obs_image_demos, repeats=n)
     sampler_size = dict(n_episodes=10, length=30, batch_size=16) if tiny else {}
     results["sampler"] = bench_sampler(repeats=max(n, 5) if not tiny else n, **sampler_size)
     results["train"] = bench_train(repeats=max(n, 5) if not tiny else n,
@@ -214,6 +229,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
                      "`relabel_no_images` is relabel on the same store converted without the cameras,",
                      "`h5py_read` a plain h5py read of every dataset of the image file (benchmarks/bench_images.py).",
                      "", report(results["images"])]
+    if "obs" in results:
+        from benchmarks.bench_obs import section
+
+        sections += ["", section(results["obs"])]
     if "inspect" in results:
         from benchmarks.bench_inspect import inspect_section
 

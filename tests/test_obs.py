@@ -1,7 +1,7 @@
 """`dtdata obs` against robomimic's own dataset_states_to_obs.py on the same states-only file.
 
 States-only inputs are what robomimic's conversion script (convert_robosuite.py) leaves: each demo's states,
-actions and model_file, no obs. They are made here from generated files by dropping everything else (h5py).
+actions and model_file, no obs (tests/raw_files.py makes them from generated files).
 Low-dim and camera frames must equal robomimic's output bit for bit, except the last next_obs row, where
 robomimic steps from a stale controller and dtdata from the restored one (as relabel and generate do).
 """
@@ -24,31 +24,12 @@ from dtdata import schemas as S
 from dtdata.cli import app
 from dtdata.io.shards import ShardSet
 from dtdata.io.store import Store
+from tests.raw_files import states_only
 from tests.test_bad_input import snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 runner = CliRunner()
-
-
-def states_only(src: Path, dst: Path, *, demos: int | None = None, steps: int | None = None) -> Path:
-    """A copy of robomimic file `src` as convert_robosuite.py leaves one: per demo only states, actions and
-    model_file (the first `demos` demos, each cut to its first `steps` states), no masks."""
-    with h5py.File(src, "r") as f, h5py.File(dst, "w") as g:
-        names = sorted(f["data"], key=lambda d: int(d.split("_")[1]))[:demos]
-        data = g.create_group("data")
-        total = 0
-        for name in names:
-            states, actions = f["data"][name]["states"][:steps], f["data"][name]["actions"][:steps]
-            grp = data.create_group(name)
-            grp.create_dataset("states", data=states)
-            grp.create_dataset("actions", data=actions)
-            grp.attrs["model_file"] = f["data"][name].attrs["model_file"]
-            grp.attrs["num_samples"] = len(actions)
-            total += len(actions)
-        data.attrs["env_args"] = f["data"].attrs["env_args"]
-        data.attrs["total"] = total
-    return dst
 
 
 def robomimic_extract(src: Path, out_name: str, *extra: str) -> Path:
