@@ -153,7 +153,8 @@ class Observer:
         rows = [self._read(state, mode) for state in ep.states]
         out = EpisodeObs(ep.episode, _stack(rows))
         if self.request.next_obs:
-            out.next_obs = {k: np.concatenate([v[1:], self._final(ep, mode)[k][None]]) for k, v in out.obs.items()}
+            final = self._final(ep, mode)
+            out.next_obs = {k: np.concatenate([v[1:], final[k][None]]) for k, v in out.obs.items()}
         out.blank = [(group, key, t) for group, obs in (("obs", out.obs), ("next_obs", out.next_obs))
                      for key, frames in obs.items() if key.endswith(IMAGE_SUFFIX)
                      for t in blank_frames(frames)]
