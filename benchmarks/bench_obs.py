@@ -78,7 +78,7 @@ def _workload(workdir: Path, src: Path, cameras: tuple[str, ...], size: int, rep
             "scaling_2_vs_1": scaling["median"], "scaling_2_vs_1_of_best": scaling["min"]}
 
 
-def bench_obs(workdir: Path, *, mg: int = 60, image_demos: int = 6, size: int = 84, repeats: int = 3,
+def bench_obs(workdir: Path, *, mg: int = 200, image_demos: int = 6, size: int = 84, repeats: int = 3,
               seed: int = 0) -> dict[str, Any]:
     """Low-dim on `mg` generated MG demos, two cameras at `size` on `image_demos` PH demos."""
     from dtdata.pipelines.generate import GenerateConfig

@@ -133,7 +133,7 @@ def main() -> None:
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
     parser.add_argument("--image-demos", type=int, default=120, help="MG episodes of the image-store benchmark (0: skip it)")
     parser.add_argument("--image-scale", type=int, default=4, help="the larger image store, as a multiple")
-    parser.add_argument("--obs-mg", type=int, default=60, help="MG demos of the low-dim obs benchmark (0: skip obs)")
+    parser.add_argument("--obs-mg", type=int, default=200, help="MG demos of the low-dim obs benchmark (0: skip obs)")
     parser.add_argument("--obs-image-demos", type=int, default=6, help="PH demos of the two-camera obs benchmark")
     parser.add_argument("--repeats", type=int, default=3, help="alternating rounds of each timed comparison")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes: check that the benchmarks run")
