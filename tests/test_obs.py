@@ -234,3 +234,35 @@ def test_store_without_states(generated, tmp_path):
     assert result.stderr.strip() == ("error: nostates.hdf5: states: missing dataset: observations are computed "
                                      "from the recorded states")
     assert snapshot(store) == before
+
+
+def test_interrupted_obs_resumes_from_finished_shards(raw_lift, tmp_path, monkeypatch):
+    """A worker lost mid-run costs only its shard: the re-run observes only what is left, same result."""
+    import dtdata.sim.observe as observe
+    from dtdata.pipelines import obs as pipeline
+
+    clean = _store_of(raw_lift, tmp_path / "clean")
+    broken = _store_of(raw_lift, tmp_path / "broken")
+    pipeline.run(pipeline.ObsConfig(clean, keys=("object",), shard_episodes=1))
+    real = observe.observe_in_worker
+    calls: list[int] = []
+
+    def dies_on_episode_2(request, item):
+        calls.append(item[1].episode)
+        if item[1].episode == 2:
+            raise RuntimeError("worker lost")
+        return real(request, item)
+
+    monkeypatch.setattr(observe, "observe_in_worker", dies_on_episode_2)
+    before = snapshot(broken)
+    with pytest.raises(RuntimeError, match="worker lost"):
+        pipeline.run(pipeline.ObsConfig(broken, keys=("object",), shard_episodes=1))
+    assert {k: v for k, v in snapshot(broken).items() if not k.startswith(".shards-")} == before
+    assert len(list(broken.glob(".shards-obs-*/*.parquet"))) == 2  # episodes 0 and 1 finished
+
+    calls.clear()
+    monkeypatch.setattr(observe, "observe_in_worker", lambda *a: (calls.append(a[-1][1].episode), real(*a))[1])
+    result = pipeline.run(pipeline.ObsConfig(broken, keys=("object",), shard_episodes=1))
+    assert result.tasks[0].resumed_shards == 2 and calls == [2, 3]
+    assert np.array_equal(_column(broken, "lift", "obs.object"), _column(clean, "lift", "obs.object"))
+    assert not list(broken.glob(".shards-*"))
