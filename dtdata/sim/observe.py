@@ -8,8 +8,6 @@ Frames are MuJoCo's offscreen renders flipped to robomimic's orientation (`ORIEN
 the picture; robosuite 1.5 renders bottom-up and robomimic's EnvRobosuite flips every rgb observation), uint8
 [H, W, 3]. One renderer per worker process: the env is built once and later episodes whose models differ only
 in numbers are patched into the live model (sim/models.py), which keeps the simulator and its GL context.
-The offscreen buffer is shrunk to the frame size: the viewport, projection and multisampling are unchanged, so
-the pixels are too, but each frame clears 84x84 samples instead of robosuite's 640x480.
 
 next_obs[t] is obs[t+1]; the last one is the observation of the true s_N, stepped from states[N-1] with the
 controllers restored (as relabel does; robomimic's own last next_obs comes from a stale controller).
@@ -125,18 +123,6 @@ class Observer:
             return
         E.restore_model(self.env, xml)
         self._patcher = ModelPatcher(xml, self.env.sim.model._model)
-        if self.request.cameras:
-            self._shrink_offscreen()
-
-    def _shrink_offscreen(self) -> None:
-        ctx = self.env.sim._render_context_offscreen
-        if ctx is None:  # robosuite makes it in reset(); render once to be sure
-            self.env.sim.render(width=self.request.size, height=self.request.size,
-                                camera_name=self.request.cameras[0])
-            ctx = self.env.sim._render_context_offscreen
-        size = self.request.size
-        if (ctx.con.offWidth, ctx.con.offHeight) != (size, size):
-            ctx.update_offscreen_size(size, size)
 
     # --- per episode ----------------------------------------------------------------------------------
 
