@@ -191,7 +191,7 @@ def test_an_episode_missing_from_the_results_fails(raw_lift, tmp_path):
     config = pipeline.ObsConfig(store, keys=("robot0_eef_pos",))
     s = Store.open(store)
     shards = ShardSet(s.path, "obs", pipeline._shard_key(s, "lift", config, config.request(False)))
-    plan = pipeline._plan_shards(s, s.files("lift")[0], config.shard_episodes)
+    plan = pipeline.plan_shards(s, s.meta("lift").files()[0], config.shard_episodes)
     assert len(plan) == 1 and len(plan[0].episodes) == 4
     first = s.read_steps("lift", [S.STATE]).filter(pa.compute.equal(pa.compute.field("episode"), 0))
     n = first.num_rows

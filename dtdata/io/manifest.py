@@ -23,6 +23,7 @@ from typing import Any
 from dtdata import schemas as S
 
 QUALITY_KEY = "quality"
+OBS_KEY = "obs"
 #: the `basis.quality` of a selection is compared whole: None when a selection ranked by nothing
 RECORDED = "recorded"  # the recorded reward column, as a quality reward
 
@@ -183,6 +184,11 @@ class TaskMeta:
         """What the last relabel replayed with (versions, signals)."""
         return dict(self._d.get("replay", {}))
 
+    @property
+    def obs(self) -> dict[str, Any]:
+        """What `dtdata obs` extracted: {image_orientation, columns: {column: {mode, versions, renderer}}}."""
+        return dict(self._d.get(OBS_KEY, {}))
+
 
 class ManifestEdits:
     """The changes a `Transaction` makes to its copy of the manifest, each named for what it means."""
@@ -227,6 +233,18 @@ class ManifestEdits:
     def episodes_changed(self, task: str) -> None:
         """The task's episodes changed: selections made before are stale."""
         self._tm(task)["rows"] = uuid.uuid4().hex[:12]
+
+    def set_file_frames(self, task: str, name: str, part: str, columns: Sequence[str]) -> None:
+        """A file's frames part (written or rewritten) and the heavy columns it holds."""
+        for f in self._tm(task)["files"]:
+            if f["name"] == name:
+                f["frames"] = {"part": part, "columns": list(columns)}
+        self.manifest["format_version"] = S.FORMAT_VERSION
+
+    def record_obs(self, task: str, orientation: str, columns: Mapping[str, dict[str, Any]]) -> None:
+        """How observation columns were extracted by replay; columns not named keep their earlier record."""
+        record = self._tm(task).setdefault(OBS_KEY, {"image_orientation": orientation, "columns": {}})
+        record["columns"].update({c: dict(v) for c, v in columns.items()})
 
     def set_next_episode(self, next_id: int) -> None:
         self.manifest["next_episode"] = next_id

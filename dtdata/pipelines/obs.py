@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,15 +27,16 @@ from dtdata import schemas as S
 from dtdata.engines import ENGINES
 from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError, StoreError
 from dtdata.io.frames import write_frames_part
-from dtdata.io.layout import frames_columns, to_blob
+from dtdata.io.layout import to_blob
+from dtdata.io.manifest import FileEntry, TaskMeta
 from dtdata.io.shards import ShardSet
 from dtdata.io.store import Store, Transaction, to_arrow
-from dtdata.pipelines.relabel import Shard, _plan_shards, _shard_inputs
+from dtdata.pipelines.relabel import Shard, plan_shards, shard_inputs
+from dtdata.progress import Progress
 from dtdata.sim.observe import ORIENTATION, EpisodeObs, EpisodeStates, ObsRequest
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[str, int, int], None]
 MODES = ("robomimic", "fresh")
 LOW_DIM = "low-dim"
 
@@ -132,29 +133,29 @@ def run(config: ObsConfig, progress: Progress | None = None) -> ObsResult:
 
 def _observe_task(store: Store, txn: Transaction, task: str, config: ObsConfig,
                   progress: Progress | None) -> tuple[TaskObs, ShardSet]:
-    tm = store.task(task)
+    meta = store.meta(task)
     eps = store.episodes(task, ["episode", "source_file", "demo", "length", "model_sha256"])
-    files = store.files(task)
-    txn.reads(task, files=[f["part"] for f in files] + [f["frames"]["part"] for f in files if f.get("frames")])
+    files = meta.files()
+    txn.reads(task, files=[f.part for f in files] + [f.frames_part for f in files if f.frames_part])
     _check_inputs(store, task, eps)
     names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
     # a store holding next_obs keeps it consistent with the obs it gets
-    request = config.request(config.next_obs or any(c.startswith("next_obs.") for c in tm["columns"]))
+    request = config.request(config.next_obs or any(c.startswith("next_obs.") for c in meta.columns))
     t0 = time.perf_counter()
     shards = ShardSet(store.path, "obs", _shard_key(store, task, config, request))
     resumed = shards.count()
-    plans = [(entry, _plan_shards(store, entry, config.shard_episodes)) for entry in files]
+    plans = [(entry, plan_shards(store, entry, config.shard_episodes)) for entry in files]
     todo = [(entry, sh) for entry, plan in plans for sh in plan if not shards.done(sh.id)]
     done = eps.height - sum(len(sh.episodes) for _, sh in todo)
-    renderer = _prepare(tm, todo, config, request)
+    renderer = _prepare(meta, todo, config, request)
     shas = dict(eps.select("episode", "model_sha256").iter_rows())
     results = _observe_all(store, task, todo, config, request, shas)
     for entry, sh in todo:
         try:
             batch = [next(results) for _ in sh.episodes]
         except DtdataError as exc:
-            file, demo = names.get(exc.episode, (entry["name"], None)) if isinstance(exc.episode, int) \
-                else (entry["name"], None)
+            file, demo = names.get(exc.episode, (entry.name, None)) if isinstance(exc.episode, int) \
+                else (entry.name, None)
             raise type(exc)(exc.message, file=file, episode=demo, field=exc.field) from exc
         shards.write(sh.id, *_shard_result(batch, sh))
         done += len(sh.episodes)
@@ -167,12 +168,12 @@ def _observe_task(store: Store, txn: Transaction, task: str, config: ObsConfig,
 
 
 def _check_inputs(store: Store, task: str, eps) -> None:
-    for entry in store.files(task):
-        names = pq.read_schema(store.resolve(entry["part"])).names
+    for entry in store.meta(task).files():
+        names = pq.read_schema(store.resolve(entry.part)).names
         for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
             if col not in names:
                 raise InputError("missing dataset: observations are computed from the recorded states",
-                                 file=entry["name"], field=ds)
+                                 file=entry.name, field=ds)
     missing = eps.filter(eps["model_sha256"].is_null())
     if missing.height:
         row = missing.row(0, named=True)
@@ -182,12 +183,12 @@ def _check_inputs(store: Store, task: str, eps) -> None:
 
 def _shard_key(store: Store, task: str, config: ObsConfig, request: ObsRequest) -> dict[str, Any]:
     """Everything a shard's contents depend on: change any of it and old shards are not reused."""
-    files = [(f["name"], f["part"], f["episodes"], f["steps"]) for f in store.files(task)]
+    files = [(f.name, f.part, f.episodes, f.steps) for f in store.meta(task).files()]
     return {"task": task, "request": request.__dict__, "files": files, "shard_episodes": config.shard_episodes,
-            "converted_at": store.manifest["provenance"].get("converted_at")}
+            "converted_at": store.converted_at}
 
 
-def _prepare(tm: dict[str, Any], todo: list[tuple[dict[str, Any], Shard]], config: ObsConfig,
+def _prepare(meta: TaskMeta, todo: list[tuple[FileEntry, Shard]], config: ObsConfig,
              request: ObsRequest) -> str | None:
     """Usage errors (unknown keys or cameras) before any work, and the renderer; builds the env here where
     workers can inherit it (low-dim only: a forked process must not inherit a GL context)."""
@@ -196,8 +197,8 @@ def _prepare(tm: dict[str, Any], todo: list[tuple[dict[str, Any], Shard]], confi
     renderer = O.render_backend() if config.cameras else None
     if config.engine != "local":
         return renderer
-    for entry in {e["source"]: e for e, _ in todo}.values():
-        env_args = tm["sources"][entry["source"]]["env_args"]
+    for entry in {e.source: e for e, _ in todo}.values():
+        env_args = meta.env_args(entry.source)
         try:
             if not config.cameras or config.workers == 1:
                 O.prewarm(env_args, request)
@@ -206,20 +207,20 @@ def _prepare(tm: dict[str, Any], todo: list[tuple[dict[str, Any], Shard]], confi
         except DtdataError as exc:
             if exc.field in ("--keys", "--cameras"):
                 raise ConfigError(exc.message, field=exc.field) from exc
-            raise SimulationError(exc.message, file=entry["name"], field=exc.field) from exc
+            raise SimulationError(exc.message, file=entry.name, field=exc.field) from exc
     return renderer
 
 
-def _observe_all(store: Store, task: str, todo: list[tuple[dict[str, Any], Shard]], config: ObsConfig,
+def _observe_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], config: ObsConfig,
                  request: ObsRequest, shas: dict[int, str]) -> Iterator[EpisodeObs]:
     from dtdata.engines import get_engine
     from dtdata.sim.observe import observe_in_worker
 
     engine = get_engine(config.engine, workers=config.workers, address=config.address,
                         inherit=config.workers > 1 and not config.cameras)
-    sources = store.task(task)["sources"]
-    env_of = {sh.id: sources[entry["source"]]["env_args"] for entry, sh in todo}
-    inputs = _shard_inputs(store, task, [sh for _, sh in todo], shas)
+    meta = store.meta(task)
+    env_of = {sh.id: meta.env_args(entry.source) for entry, sh in todo}
+    inputs = shard_inputs(store, task, [sh for _, sh in todo], shas)
     items = ((env_of[sh.id], EpisodeStates(ep.episode, ep.model_xml, ep.states, ep.actions)) for sh, ep in inputs)
     yield from engine.map(observe_in_worker, items, args=(request,))
 
@@ -244,7 +245,7 @@ def _shard_result(batch: list[EpisodeObs], sh: Shard) -> tuple[pa.Table, dict[st
     return pa.table(cols), {"specs": specs, "blank": blank, "shard": sh.id}
 
 
-def _aggregate(store: Store, txn: Transaction, task: str, plans: list[tuple[dict[str, Any], list[Shard]]],
+def _aggregate(store: Store, txn: Transaction, task: str, plans: list[tuple[FileEntry, list[Shard]]],
                shards: ShardSet, names: dict[int, tuple[str, str]]) -> tuple[dict[str, dict], list[dict]]:
     """Commit every shard into its file's parts, in plan order; checks that each part gets all its rows."""
     specs: dict[str, dict] = {}
@@ -257,13 +258,13 @@ def _aggregate(store: Store, txn: Transaction, task: str, plans: list[tuple[dict
         heavy = [c for c, d in specs.items() if S.is_heavy(d["dtype"], tuple(d["shape"]))]
         light = [c for c in specs if c not in heavy]
         merged = pa.concat_tables([shards.read(sh.id, columns=[S.EPISODE, *light])[0] for sh in plan])
-        want = pq.read_table(store.resolve(entry["part"]), columns=[S.EPISODE])[S.EPISODE]
+        want = pq.read_table(store.resolve(entry.part), columns=[S.EPISODE])[S.EPISODE]
         if not merged[S.EPISODE].equals(want):
             missing = sorted(set(want.to_pylist()) - set(merged[S.EPISODE].to_pylist()))
             raise StoreError(f"observations cover {merged.num_rows} of the file's {len(want)} rows "
-                             f"(episodes missing: {missing[:5]})", file=entry["name"], field="obs")
+                             f"(episodes missing: {missing[:5]})", file=entry.name, field="obs")
         if light:
-            txn.set_step_columns(entry["part"], {c: merged[c] for c in light})
+            txn.set_step_columns(entry.part, {c: merged[c] for c in light})
         if heavy:
             _write_heavy(store, txn, task, entry, plan, shards, heavy)
     for b in blanks:
@@ -272,19 +273,15 @@ def _aggregate(store: Store, txn: Transaction, task: str, plans: list[tuple[dict
     return specs, blanks
 
 
-def _write_heavy(store: Store, txn: Transaction, task: str, entry: dict[str, Any], plan: list[Shard],
+def _write_heavy(store: Store, txn: Transaction, task: str, entry: FileEntry, plan: list[Shard],
                  shards: ShardSet, heavy: list[str]) -> None:
-    had = frames_columns(entry)
+    had = list(entry.frames_columns) if entry.frames_part else []
     keep = [c for c in had if c not in heavy]
-    old = store.resolve(entry["frames"]["part"]) if had else None
-    rel = entry["frames"]["part"] if had else S.frames_part_path(entry["part"])
+    old = store.resolve(entry.frames_part) if had else None
+    rel = entry.frames_part if had else S.frames_part_path(entry.part)
     tables = (shards.read(sh.id, columns=[*S.STEP_KEY_COLUMNS, *heavy])[0] for sh in plan)
     columns = write_frames_part(txn, rel, old, keep, tables)
-    _file_entry(txn, task, entry["name"])["frames"] = {"part": rel, "columns": columns}
-
-
-def _file_entry(txn: Transaction, task: str, name: str) -> dict[str, Any]:
-    return next(f for f in txn.manifest["tasks"][task]["files"] if f["name"] == name)
+    txn.set_file_frames(task, entry.name, rel, columns)
 
 
 def _record(txn: Transaction, task: str, request: ObsRequest, specs: dict[str, dict], renderer: str | None) -> None:
@@ -294,16 +291,13 @@ def _record(txn: Transaction, task: str, request: ObsRequest, specs: dict[str, d
 
     import dtdata
 
-    tm = txn.manifest["tasks"][task]
-    tm["columns"].update(specs)
-    if any(S.is_heavy(d["dtype"], tuple(d["shape"])) for d in specs.values()):
-        txn.manifest["format_version"] = S.FORMAT_VERSION
+    for spec in specs.values():
+        txn.set_column_spec(task, S.ColumnSpec.from_dict(spec))
     how = {"mode": request.mode, "dtdata": dtdata.__version__, "robosuite": robosuite.__version__,
            "mujoco": mujoco.__version__}
-    record = tm.setdefault("obs", {"image_orientation": ORIENTATION, "columns": {}})
-    for col, spec in specs.items():  # columns extracted earlier and not replaced keep their own record
-        image = len(spec["shape"]) == 3
-        record["columns"][col] = {**how, "renderer": renderer} if image else how
+    # columns extracted earlier and not replaced keep their own record
+    txn.record_obs(task, ORIENTATION, {col: {**how, "renderer": renderer} if len(spec["shape"]) == 3 else how
+                                       for col, spec in specs.items()})
     keys = sorted({c.split(".", 1)[1] for c in specs if not c.endswith("_image")})
     _update_fidelity(txn, task, request, keys)
 

@@ -140,7 +140,7 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
     shards = ShardSet(store.path, "relabel", _shard_key(store, task, defs, signals, config))
     resumed = shards.count()
-    plans = [(entry, _plan_shards(store, entry, config.shard_episodes)) for entry in meta.files()]
+    plans = [(entry, plan_shards(store, entry, config.shard_episodes)) for entry in meta.files()]
     todo = [(entry, sh) for entry, plan in plans for sh in plan if not shards.done(sh.id)]
     done = eps.height - sum(len(sh.episodes) for _, sh in todo)
     # one map over every file: the workers and their envs are built once per task, not once per file
@@ -193,7 +193,7 @@ def _shard_key(store: Store, task: str, defs: dict, signals: frozenset[str], con
             "shard_episodes": config.shard_episodes, "converted_at": store.converted_at}
 
 
-def _plan_shards(store: Store, entry: FileEntry, size: int) -> list[Shard]:
+def plan_shards(store: Store, entry: FileEntry, size: int) -> list[Shard]:
     out = []
     for rg, group in enumerate(store.iter_part_row_groups(entry.part, [S.EPISODE])):
         ids = group[S.EPISODE].to_numpy()
@@ -224,7 +224,7 @@ def _check_inputs(store: Store, task: str, eps) -> None:
                          episode=row["demo"], field="model_file")
 
 
-def _shard_inputs(store: Store, task: str, shards: list[Shard],
+def shard_inputs(store: Store, task: str, shards: list[Shard],
                   shas: dict[int, str]) -> Iterator[tuple[Shard, EpisodeInput]]:
     """The episodes of the shards in order, each row group read once, with only the columns replay needs."""
     specs = store.column_specs(task)
@@ -260,7 +260,7 @@ def _replay_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], si
 
     meta = store.meta(task)
     env_of = {sh.id: meta.env_args(entry.source) for entry, sh in todo}
-    inputs = _shard_inputs(store, task, [sh for _, sh in todo], shas)
+    inputs = shard_inputs(store, task, [sh for _, sh in todo], shas)
     items = ((env_of[sh.id], ep) for sh, ep in inputs)
     yield from engine.map(replay_in_worker, items, args=(task, signals, config.fidelity))
 
