@@ -280,16 +280,29 @@ def quality(
         "--reward", help="Reward to rank by, repeatable: a relabelled one (dense, sparse, semi-sparse) or `recorded` "
         "(the recorded reward column). Default (or all): every relabelled reward.")] = None,
     task: Annotated[str | None, typer.Option(help="Only this task (default: every task).")] = None,
+    score: Annotated[list[str] | None, typer.Option(
+        "--score", help="Quality score to compute as quality.<name>, repeatable: length, return-rate, "
+        "time-to-success, idle, jerk, path-efficiency, gripper-chatter, bc-loglik; all (every one); default: every "
+        "one the store's columns allow but the learned bc-loglik.")] = None,
+    against: Annotated[str | None, typer.Option(
+        help="Judge every score against an ordering: masks (or sources) best first, e.g. better,okay,worse, or "
+        "one numeric episodes column: Spearman ρ and AUROC, beside the length-only baseline.")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Rank episodes: return, success, success_step and percentile per episode into episodes.parquet; a table per
-    source and the rank correlations that show whether a reward ranks PH above MH above MG."""
+    source and the rank correlations that show whether a reward ranks PH above MH above MG; quality scores."""
+    from dtdata.pipelines import _scores
     from dtdata.pipelines import quality as pipeline
 
-    result = _call(lambda: pipeline.run(pipeline.QualityConfig(store, tuple(reward or ()), task)))
+    result = _call(lambda: pipeline.run(pipeline.QualityConfig(
+        store, tuple(reward or ()), task, tuple(score or ("auto",)), _scores.parse_against(against))))
     if as_json:
         _print_json(result.to_dict())
         return
+    _print_quality(result)
+
+
+def _print_quality(result: Any) -> None:
     cols = ["source", "episodes", "success", "mean length", "return p10", "return p50", "return p90", "mean pct"]
     for t, rewards in result.rewards.items():
         for r in rewards:
@@ -302,6 +315,13 @@ def quality(
                                         "ρ tier"],
                      [[k.task, k.reward, k.episodes, k.successes, _num(k.rho_success), _num(k.rho_speed),
                        _num(k.rho_tier)] for k in result.rankings]))
+    for a in result.against:
+        levels = ", ".join(f"{k} {v}" for k, v in a.levels.items()) or "a column"
+        rows = [[j.score, j.episodes, _num(j.rho), _num(j.auroc),
+                 "baseline" if j.score == "length" else {True: "yes", False: "no", None: "-"}[j.beats_baseline]]
+                for j in a.scores]
+        out.print(_table(f"{a.task}: scores against {a.ordering} ({levels}); higher score = better",
+                         ["score", "episodes", "ρ", "AUROC", "beats length"], rows))
 
 
 @app.command(name="select")

@@ -16,6 +16,7 @@ from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, Transaction
+from dtdata.pipelines import _scores
 
 log = logging.getLogger(__name__)
 
@@ -28,8 +29,15 @@ class QualityConfig:
     store: Path
     rewards: tuple[str, ...] = ()  # empty or ("all",): every relabelled reward; "recorded": the recorded column
     task: str | None = None  # None: every task
+    scores: tuple[str, ...] = ()  # quality scores (dtdata.scores) to compute; ("all",) every one, ("auto",) the cheap
+    against: tuple[str, ...] | None = None  # judge the scores against these ordered masks (best first) or a column
 
     def __post_init__(self) -> None:
+        from dtdata import scores as SC
+
+        for name in self.scores:
+            if name not in ("all", "auto"):
+                SC.get(name)
         for r in self.rewards:
             if not r or not r.replace("-", "").replace("_", "").isalnum():
                 raise ConfigError(f"--reward must be a reward name such as semi-sparse or recorded, got {r!r}")
@@ -71,6 +79,8 @@ class QualityResult:
     sources: list[SourceQuality] = field(default_factory=list)
     rankings: list[RewardRanking] = field(default_factory=list)
     seconds: float = 0.0
+    scores: dict[str, list[str]] = field(default_factory=dict)  # task -> scores computed
+    against: list[Any] = field(default_factory=list)  # pipelines._scores.Against per task, with --against
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -85,11 +95,14 @@ def run(config: QualityConfig) -> QualityResult:
     if not tasks:
         raise StoreError("holds no tasks; run `dtdata convert` first", file=store.path)
     plan = {task: rewards_to_compute(store, task, config.rewards) for task in tasks}
+    asked = config.scores or (("auto",) if config.against is not None else ())
+    score_plan = {task: _scores.resolve(store, task, asked) for task in tasks}
     frames: dict[str, pl.DataFrame] = {}
     with store.transaction("quality") as txn:
         for task, rewards in plan.items():
             frames[task] = compute_task(store, task, rewards)
             write_task(txn, task, frames[task], rewards)
+            frames[task] = _scores.add_to(store, txn, task, frames[task], score_plan[task])
         txn.commit()
     sources: list[SourceQuality] = []
     rankings: list[RewardRanking] = []
@@ -97,7 +110,9 @@ def run(config: QualityConfig) -> QualityResult:
         for reward in rewards:
             sources += [SourceQuality(task=task, reward=reward, **row) for row in Q.source_summary(frames[task], reward)]
             rankings.append(_ranking(frames[task], task, reward))
-    return QualityResult(store.path, plan, sources, rankings, time.perf_counter() - t0)
+    judged = [_scores.against(frames[t], t, config.against, score_plan[t], store.path / t / S.EPISODES_FILE)
+              for t in tasks] if config.against is not None else []
+    return QualityResult(store.path, plan, sources, rankings, time.perf_counter() - t0, score_plan, judged)
 
 
 def rewards_to_compute(store: Store, task: str, asked: tuple[str, ...]) -> list[str]:

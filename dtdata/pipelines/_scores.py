@@ -1,0 +1,225 @@
+"""Quality scores of a task's episodes (dtdata.scores) read from the store, written as `quality.<name>` and
+`percentile.quality.<name>` episode columns, and judged against an ordering (`dtdata quality --against`)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from dtdata import quality as Q
+from dtdata import schemas as S
+from dtdata import scores as SC
+from dtdata.errors import ConfigError, StoreError
+from dtdata.io.store import Store, Transaction, column_to_numpy
+
+log = logging.getLogger(__name__)
+
+#: manifest key (per task): score -> its definition when its columns were computed
+SCORES_KEY = "quality_scores"
+#: `--score` values beyond the names: every score the store can give; those but the learned one
+ALL, AUTO = "all", "auto"
+
+
+def resolve(store: Store, task: str, asked: Sequence[str]) -> list[str]:
+    """The scores to compute: named ones must be computable; `all`/`auto` take those the task's columns allow."""
+    columns = store.steps_schema(task).names
+    if not asked:
+        return []
+    if tuple(asked) in ((ALL,), (AUTO,)):
+        names = [n for n, d in SC.SCORES.items() if asked[0] == ALL or not d.learned]
+        return [n for n in names if SC.available(SC.SCORES[n], columns) is None]
+    for name in asked:
+        why = SC.available(SC.get(name), columns)
+        if why is not None:
+            raise StoreError(f"task {task!r}: {why}", file=store.path, field="--score")
+    return list(dict.fromkeys(asked))
+
+
+def compute(store: Store, task: str, names: Sequence[str], episodes: pl.DataFrame) -> pl.DataFrame:
+    """`episode` and, per score, `quality.<name>` and `percentile.quality.<name>`, one row per episode."""
+    ids = episodes[S.EPISODE].to_list()
+    out = pl.DataFrame({S.EPISODE: ids}, schema={S.EPISODE: pl.Int64})
+    if not names:
+        return out
+    defs = [SC.get(n) for n in names]
+    arrays = read_arrays(store, task, defs)
+    missing = [e for e in ids if e not in arrays]
+    if missing:
+        raise StoreError("has no steps in the steps parts", file=store.path / task / S.EPISODES_FILE,
+                         episode=missing[0], field=Q.LENGTH)
+    for d in defs:
+        values = _learned(store, task, episodes, arrays) if d.learned else [d.score(arrays[e][0]) for e in ids]
+        col = pl.Series(d.column, values, dtype=pl.Float64).fill_nan(None)
+        # undefined scores (null) rank below every defined one, tied among themselves
+        ranked = pl.col(d.column).fill_null(pl.col(d.column).min() - 1.0)
+        out = out.with_columns(col).with_columns(_percentile_of(ranked).alias(d.percentile))
+    log.info("scores of %s: %s", task, ", ".join(names))
+    return out
+
+
+def _percentile_of(expr: pl.Expr) -> pl.Expr:
+    n, rank = expr.count(), expr.rank("average")
+    return pl.when(n > 1).then(100.0 * (rank - 1) / (n - 1)).otherwise(pl.lit(100.0)).cast(pl.Float64)
+
+
+def read_arrays(store: Store, task: str, defs: Sequence[SC.ScoreDef]) -> dict[int, tuple[SC.EpisodeArrays, Any]]:
+    """Per episode id, its EpisodeArrays and (for the learned score) its low-dim state, one row group at a time."""
+    schema = store.steps_schema(task).names
+    wanted = {c for d in defs for c in d.needs if c != "obs.*"}
+    state_cols = _state_columns(schema) if any(d.learned for d in defs) else []
+    cols = [S.EPISODE, S.ACTION, *sorted(wanted | {c for c in (SC.EEF, SC.OBJECT) if c in schema}), *state_cols]
+    cols = list(dict.fromkeys(cols))
+    out: dict[int, tuple[SC.EpisodeArrays, Any]] = {}
+    for entry in store.files(task):
+        try:
+            for group in store.iter_part_row_groups(entry["part"], cols):
+                out.update(_episodes_of(group, state_cols))
+        except (KeyError, pa.ArrowInvalid) as exc:
+            raise StoreError(f"cannot read {', '.join(cols)} ({exc})", file=store.path / entry["part"]) from None
+    return out
+
+
+def _state_columns(schema: Sequence[str]) -> list[str]:
+    from dtdata.pipelines._data import DEFAULT_OBS_KEYS
+
+    default = [f"obs.{k}" for k in DEFAULT_OBS_KEYS if f"obs.{k}" in schema]
+    return default or [c for c in schema if c.startswith("obs.")]
+
+
+def _episodes_of(group: pa.Table, state_cols: Sequence[str]) -> dict[int, tuple[SC.EpisodeArrays, Any]]:
+    ep = group[S.EPISODE].to_numpy()
+    cuts = np.flatnonzero(np.diff(ep)) + 1
+    spans = zip(np.r_[0, cuts], np.r_[cuts, len(ep)], strict=True)
+
+    def col(name: str) -> np.ndarray | None:
+        if name not in group.column_names:
+            return None
+        values = column_to_numpy(group[name])
+        return values if name in (S.SUCCESS, SC.DENSE) else values.reshape(len(values), -1)
+
+    act, eef, obj = col(S.ACTION), col(SC.EEF), col(SC.OBJECT)
+    success, dense = col(S.SUCCESS), col(SC.DENSE)
+    states = np.concatenate([col(c) for c in state_cols], axis=1) if state_cols else None
+    out = {}
+    for a, b in spans:
+        cut = (lambda x: None if x is None else x[a:b])  # noqa: E731
+        out[int(ep[a])] = (SC.EpisodeArrays(act[a:b], cut(eef), cut(obj), cut(success), cut(dense)), cut(states))
+    return out
+
+
+def _learned(store: Store, task: str, episodes: pl.DataFrame, arrays: dict) -> list[float | None]:
+    from dtdata.learn.loglik import bc_loglik, groups_of
+
+    ids = episodes[S.EPISODE].to_list()
+    operators = [SC.operator_of(k) for k in episodes[Q.FILTER_KEYS].to_list()]
+    groups = groups_of(ids, operators)
+    states = [arrays[e][1] for e in ids]
+    actions = [arrays[e][0].actions for e in ids]
+    values = bc_loglik(states, actions, groups)
+    return [None if np.isnan(v) else float(v) for v in values]
+
+
+def definition(name: str) -> dict[str, Any]:
+    """What the manifest records for a score: enough to say exactly what its column means."""
+    d = SC.get(name)
+    record: dict[str, Any] = {"unit": d.unit, "sign": d.sign}
+    if name == "idle":
+        record |= {"action_eps": SC.ACTION_EPS, "motion_eps": SC.MOTION_EPS}
+    elif name == "path-efficiency":
+        record |= {"lift_eps": SC.LIFT_EPS}
+    elif name == "gripper-chatter":
+        record |= {"grip_eps": SC.GRIP_EPS}
+    elif d.learned:
+        from dtdata.learn.loglik import LoglikConfig
+
+        c = LoglikConfig()
+        record |= {"hidden": c.hidden, "steps": c.steps, "folds": c.folds, "seed": c.seed}
+    return record
+
+
+def write(txn: Transaction, task: str, frame: pl.DataFrame, names: Sequence[str]) -> None:
+    """Stage the score columns and record their definitions (the one place this module touches the manifest)."""
+    if not names:
+        return
+    cols = [S.EPISODE, *(c for n in names for c in (SC.score_column(n), SC.score_percentile_column(n)))]
+    schema = pa.schema([(c, pa.int64() if c == S.EPISODE else pa.float64()) for c in cols])
+    txn.set_episode_columns(task, frame.select(cols).to_arrow().cast(schema))
+    record = txn.manifest["tasks"][task].setdefault(SCORES_KEY, {})
+    for name in names:
+        record[name] = definition(name)
+
+
+def recorded(tm: dict[str, Any], name: str) -> dict[str, Any] | None:
+    """The definition a task's `quality.<name>` was computed with (None: never computed)."""
+    return tm.get(SCORES_KEY, {}).get(name)
+
+
+def is_current(tm: dict[str, Any], episode_columns: Sequence[str], name: str) -> bool:
+    return SC.score_column(name) in episode_columns and recorded(tm, name) == definition(name)
+
+
+# --- --against ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Against:
+    task: str
+    ordering: str  # as given: "better,okay,worse" or a column
+    levels: dict[str, int]  # episodes per level, best first ({} for a column)
+    scores: list[SC.Judged]
+
+
+def parse_against(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not names:
+        raise ConfigError("--against is empty: give ordered masks (better,okay,worse) or a column")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"--against names a mask twice: {text}")
+    return names
+
+
+def against(frame: pl.DataFrame, task: str, order: Sequence[str], names: Sequence[str], where: Any) -> Against:
+    """Each computed score (and the length baseline) judged against the ordering, best first."""
+    truth, levels = _truth(frame, order, where)
+    columns = {n: frame[SC.score_column(n)].cast(pl.Float64).fill_null(np.nan).to_numpy() for n in names}
+    if SC.BASELINE not in columns:
+        columns = {SC.BASELINE: -frame[Q.LENGTH].cast(pl.Float64).to_numpy(), **columns}
+    return Against(task, ",".join(order), levels, SC.judge(columns, truth))
+
+
+def _truth(frame: pl.DataFrame, order: Sequence[str], where: Any) -> tuple[np.ndarray, dict[str, int]]:
+    if len(order) == 1 and order[0] in frame.columns:
+        col = frame[order[0]]
+        if not (col.dtype.is_numeric() or col.dtype == pl.Boolean):
+            raise StoreError(f"column {order[0]!r} is {col.dtype}, not numbers or true/false",
+                             file=where, field=order[0])
+        return col.cast(pl.Float64).fill_null(np.nan).to_numpy(), {}
+    keys = frame[Q.FILTER_KEYS].to_list()
+    sources = frame[Q.SOURCE].to_list()
+    have = {k for ks in keys for k in (ks or ())} | set(sources)
+    for name in order:
+        if name not in have:
+            known = ", ".join(sorted(have))
+            raise StoreError(f"{name!r} is no filter key, source or episodes column (known: {known})",
+                             file=where, field="--against")
+    truth = SC.ordering_levels(keys, sources, order)
+    levels = {name: int(np.sum(truth == len(order) - i)) for i, name in enumerate(order)}
+    return truth, levels
+
+
+def add_to(store: Store, txn: Transaction, task: str, frame: pl.DataFrame, names: Sequence[str]) -> pl.DataFrame:
+    """`frame` (a task's episodes) with the scores computed, staged into `txn` and joined on."""
+    if not names:
+        return frame
+    txn.reads(task, files=[f["part"] for f in store.files(task)])
+    scored = compute(store, task, names, frame)
+    write(txn, task, scored, names)
+    return frame.drop([c for c in scored.columns if c != S.EPISODE], strict=False).join(scored, on=S.EPISODE)
