@@ -344,15 +344,20 @@ def select_episodes(
         "--mask", help="Filter key the episodes must carry (a robomimic mask such as better, or a selection); "
         "repeatable.")] = None,
     task: Annotated[str | None, typer.Option(help="Only this task (default: every task).")] = None,
+    by_score: Annotated[str | None, typer.Option(
+        help="Rank --top by this quality score (quality.<name>, computed first if missing) instead of the "
+        "return, e.g. path-efficiency or bc-loglik.")] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Select episodes (%BC's top X% by return, and/or filters) and store them as a named filter key."""
+    """Select episodes (%BC's top X% by return or a quality score, and/or filters) and store them as a named
+    filter key."""
     from dtdata import quality as lib
     from dtdata.pipelines import select as pipeline
 
     src = None if sources is None else tuple(s.strip() for s in sources.split(",") if s.strip())
     result = _call(lambda: pipeline.run(pipeline.SelectConfig(
         store, None if top is None else lib.parse_top(top), by, reward, name, where, src, tuple(mask or ()), task,
+        by_score,
     )))
     if as_json:
         _print_json(result.to_dict())
@@ -360,7 +365,8 @@ def select_episodes(
     rows = [[t.task, t.candidates, t.episodes, t.steps, ", ".join(f"{k} {v}" for k, v in t.by_source.items()),
              _num(t.min_return), _num(t.max_return)] for t in result.tasks]
     out.print(_table(f"selection {result.name}: {result.definition}",
-                     ["task", "candidates", "episodes", "steps", "by source", "min return", "max return"], rows))
+                     ["task", "candidates", "episodes", "steps", "by source", "min " + (by_score or "return"),
+                      "max " + (by_score or "return")], rows))
 
 
 # --- train / evaluate / compare -----------------------------------------------------------------------------
@@ -426,6 +432,8 @@ def train(
     select: Annotated[str | None, typer.Option(help="Train on a selection or filter key (%BC: a `dtdata select` name).")] = None,
     top: Annotated[str | None, typer.Option(help="Select the top X% by return first (e.g. 10%) and train on it.")] = None,
     by: Annotated[str, typer.Option(help="--top counts trajectories or steps.")] = "trajectories",
+    score: Annotated[str | None, typer.Option(help="--top ranks by this quality score instead of the return "
+                                              "(e.g. path-efficiency; see `dtdata quality --score`).")] = None,
     sources: Annotated[str | None, typer.Option(help="Comma-separated sources to train on (ph,mh,mg).")] = None,
     task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
     store: Annotated[Path | None, typer.Option(help="Store for HDF5 inputs (default RUN_DIR/store); reused if there.")] = None,
@@ -450,7 +458,7 @@ def train(
 
         config = pipeline.TrainPipelineConfig(
             inputs=tuple(inputs), out=out_dir, model=model, context=context, head=head, tokens=tokens, size=size,
-            reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by,
+            reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by, score=score,
             sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
             steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, eval_episodes=eval_episodes,
             eval_horizon=horizon, workers=workers,

@@ -223,3 +223,22 @@ def add_to(store: Store, txn: Transaction, task: str, frame: pl.DataFrame, names
     scored = compute(store, task, names, frame)
     write(txn, task, scored, names)
     return frame.drop([c for c in scored.columns if c != S.EPISODE], strict=False).join(scored, on=S.EPISODE)
+
+
+# --- ranking by a score (select --by-score, train --score) --------------------------------------------------------
+
+
+def check_rank_by(score: str, top: float | None, option: str = "--by-score") -> None:
+    if score not in SC.SCORES:
+        raise ConfigError(f"unknown score {score!r} (known: {', '.join(SC.SCORES)})", field=option)
+    if top is None:
+        raise ConfigError("a score ranks the episodes for --top; give --top too", field=option)
+
+
+def ranked_by_score(store: Store, txn: Transaction, task: str, episodes: pl.DataFrame, score: str) -> pl.DataFrame:
+    """The task's episodes with a current `quality.<score>` column (computed and staged here if missing)."""
+    if is_current(store.task(task), episodes.columns, score):
+        return episodes
+    names = resolve(store, task, (score,))
+    log.info("computing score %s of %s first", score, task)
+    return add_to(store, txn, task, episodes, names)

@@ -76,6 +76,7 @@ def quality_stage(config: Any, store: Store, task: str, stages: Any) -> Store:
 def selection_name(config: Any) -> str:
     """`top10`, `top10-steps`, and with --sources `top10-ph-mh`: a name per distinct selection rule."""
     name = Q.default_selection_name(config.top, config.top_by)
+    name += f"-{config.score}" if getattr(config, "score", None) else ""
     return name + ("-" + "-".join(config.sources) if config.sources else "")
 
 
@@ -89,13 +90,15 @@ def select_stage(config: Any, store: Store, task: str, stages: Any) -> tuple[str
     with stages.stage("select") as note:
         have = store.task(task).get("selections", {}).get(name)
         want = {"top": config.top, "by": config.top_by, "reward": config.reward,
-                "sources": list(config.sources) if config.sources is not None else None}
+                "sources": list(config.sources) if config.sources is not None else None,
+                "score": getattr(config, "score", None)}
         if have is not None and all(have.get(k) == v for k, v in want.items()) \
                 and select.stale_reason(store.task(task), name) is None:
             note.update(status="reused", detail=f"{name}: {have.get('episodes')} episodes")
             return name, store
         result = select.run(select.SelectConfig(store.path, top=config.top, by=config.top_by, reward=config.reward,
-                                                name=name, sources=config.sources, task=task))
+                                                name=name, sources=config.sources, task=task,
+                                                score=getattr(config, "score", None)))
         note["detail"] = f"{name}: {sum(t.episodes for t in result.tasks)} episodes"
     return name, Store.open(store.path)
 

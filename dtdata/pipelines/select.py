@@ -16,6 +16,8 @@ from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, Transaction
+from dtdata import scores as SC
+from dtdata.pipelines import _scores
 from dtdata.pipelines import quality as quality_pipeline
 
 log = logging.getLogger(__name__)
@@ -34,8 +36,11 @@ class SelectConfig:
     sources: tuple[str, ...] | None = None
     masks: tuple[str, ...] = ()  # filter keys every selected episode must carry
     task: str | None = None  # None: every task, each ranked among its own episodes
+    score: str | None = None  # rank --top by this quality score (dtdata.scores) instead of the return
 
     def __post_init__(self) -> None:
+        if self.score is not None:
+            _scores.check_rank_by(self.score, self.top)
         if self.top is not None and not (0 < self.top <= 1):
             raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
         if self.by not in Q.TOP_BY:
@@ -54,9 +59,15 @@ class SelectConfig:
             raise ConfigError("--where is empty")
 
     @property
+    def rank_column(self) -> str:
+        """The column --top ranks by: `quality.<score>` with --by-score, else `return.<reward>`."""
+        return S.return_column(self.reward) if self.score is None else SC.score_column(self.score)
+
+    @property
     def selection_name(self) -> str:
         assert self.name is not None or self.top is not None  # checked on construction
-        return self.name or Q.default_selection_name(self.top, self.by)  # type: ignore[arg-type]
+        default = Q.default_selection_name(self.top, self.by)  # type: ignore[arg-type]
+        return self.name or (default if self.score is None else f"{default}-{self.score}")
 
 
 @dataclass(frozen=True)
@@ -110,22 +121,23 @@ def _select_task(store: Store, txn: Transaction, task: str, name: str, definitio
                          file=store.path)
     chosen = candidates
     if config.top is not None:
-        chosen = Q.TOP_BY[config.by](candidates, S.return_column(config.reward), config.top)
+        chosen = Q.TOP_BY[config.by](candidates, config.rank_column, config.top)
     # what the choice was made from: the returns ranked by (or every column, for --where)
-    txn.reads(task, columns=["*"] if config.where else [S.return_column(config.reward), Q.SOURCE])
+    txn.reads(task, columns=["*"] if config.where else [config.rank_column, Q.SOURCE])
     _write_filter_key(txn, task, episodes, chosen[S.EPISODE], name)
     record = {
         "definition": definition, "episodes": chosen.height, "steps": int(chosen[Q.LENGTH].sum()),
-        "reward": config.reward if config.top is not None else None, "top": config.top,
+        "reward": config.reward if config.top is not None and config.score is None else None, "top": config.top,
+        "score": config.score,
         "by": config.by if config.top is not None else None, "where": config.where,
         "sources": list(config.sources) if config.sources is not None else None, "masks": list(config.masks),
         "candidates": candidates.height, "candidate_steps": int(candidates[Q.LENGTH].sum()),
         "basis": basis(txn.manifest["tasks"][task], config.reward if config.top is not None else None,
-                       config.where is not None),
+                       config.where is not None, config.score),
     }
     txn.manifest["tasks"][task].setdefault("selections", {})[name] = record
     log.info("selection %s of %s: %d of %d episodes", name, task, chosen.height, candidates.height)
-    ret = S.return_column(config.reward)
+    ret = config.rank_column
     lo, hi = (chosen[ret].min(), chosen[ret].max()) if config.top is not None else (None, None)
     counts = dict(chosen.group_by(Q.SOURCE).len().sort(Q.SOURCE).iter_rows())
     return TaskSelection(task, candidates.height, record["candidate_steps"], chosen.height, record["steps"],
@@ -135,6 +147,8 @@ def _select_task(store: Store, txn: Transaction, task: str, name: str, definitio
 def _episodes_ranked_by(store: Store, txn: Transaction, task: str, config: SelectConfig) -> pl.DataFrame:
     """The task's episodes, with current `return.<reward>` columns (computed and written here if missing)."""
     episodes = store.episodes(task)
+    if config.score is not None and config.top is not None:
+        return _scores.ranked_by_score(store, txn, task, episodes, config.score)
     if config.top is None or quality_pipeline.is_current(store.task(task), episodes.columns, config.reward):
         return episodes
     rewards = quality_pipeline.rewards_to_compute(store, task, (config.reward,))
@@ -144,9 +158,11 @@ def _episodes_ranked_by(store: Store, txn: Transaction, task: str, config: Selec
     return frame
 
 
-def basis(tm: dict[str, Any], reward: str | None, where: bool) -> dict[str, Any]:
+def basis(tm: dict[str, Any], reward: str | None, where: bool, score: str | None = None) -> dict[str, Any]:
     """What a selection was made from: the task's episodes and the quality it ranked or filtered by."""
     quality = tm.get(quality_pipeline.QUALITY_KEY, {})
+    if score is not None and not where:
+        return {"rows": tm.get("rows"), "quality": _scores.recorded(tm, score)}
     return {"rows": tm.get("rows"), "quality": quality if where else quality.get(reward) if reward else None}
 
 
@@ -155,7 +171,7 @@ def stale_reason(tm: dict[str, Any], name: str) -> str | None:
     record = tm.get("selections", {}).get(name)
     if record is None or "basis" not in record:
         return None
-    now = basis(tm, record.get("reward"), record.get("where") is not None)
+    now = basis(tm, record.get("reward"), record.get("where") is not None, record.get("score"))
     if now["rows"] != record["basis"]["rows"]:
         return "the task's episodes changed since it was made (a file was converted)"
     if now["quality"] != record["basis"]["quality"]:
@@ -168,7 +184,7 @@ def config_of(store: Path, name: str, record: dict[str, Any], task: str) -> Sele
     return SelectConfig(store, top=record.get("top"), by=record.get("by") or "trajectories",
                         reward=record.get("reward") or "semi-sparse", name=name, where=record.get("where"),
                         sources=tuple(record["sources"]) if record.get("sources") else None,
-                        masks=tuple(record.get("masks") or ()), task=task)
+                        masks=tuple(record.get("masks") or ()), task=task, score=record.get("score"))
 
 
 def _check_name(store: Store, task: str, name: str) -> None:
@@ -216,7 +232,8 @@ def describe(config: SelectConfig) -> str:
         return f"episodes {filters}"
     pct = Q.default_selection_name(config.top, "trajectories").removeprefix("top")
     unit = "trajectories" if config.by == "trajectories" else "steps (whole episodes)"
-    head = f"top {pct}% of {unit} by return.{config.reward.replace('-', '_')}, ties by episode id"
+    by = f"return.{config.reward.replace('-', '_')}" if config.score is None else config.rank_column
+    head = f"top {pct}% of {unit} by {by}, ties by episode id"
     return head + (f", among episodes {filters}" if filters else "")
 
 

@@ -52,6 +52,7 @@ class TrainPipelineConfig:
     select: str | None = None  # a selection or filter key to train on (%BC)
     top: float | None = None  # make a top-X selection first (a fraction in (0, 1]) and train on it
     top_by: str = "trajectories"
+    score: str | None = None  # --top ranks by this quality score (dtdata.scores) instead of the return
     sources: tuple[str, ...] | None = None
     task: str | None = None
     store: Path | None = None  # where HDF5 inputs are converted to; None: RUN_DIR/store
@@ -80,6 +81,10 @@ class TrainPipelineConfig:
             raise ConfigError("--select and --top both choose the episodes; give one")
         if self.top is not None and not 0 < self.top <= 1:
             raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
+        if self.score is not None:
+            from dtdata.pipelines._scores import check_rank_by
+
+            check_rank_by(self.score, self.top, "--score")
         if self.top_by not in Q.TOP_BY:
             raise ConfigError(f"--by must be one of {', '.join(Q.TOP_BY)}, got {self.top_by!r}")
         if self.sources is not None and not self.sources:
