@@ -103,6 +103,9 @@ def run(config: QualityConfig) -> QualityResult:
             frames[task] = compute_task(store, task, rewards)
             write_task(txn, task, frames[task], rewards)
             frames[task] = _scores.add_to(store, txn, task, frames[task], score_plan[task])
+        # a bad --against fails before anything is written
+        judged = [_scores.against(frames[t], t, config.against, score_plan[t], store.path / t / S.EPISODES_FILE)
+                  for t in tasks] if config.against is not None else []
         txn.commit()
     sources: list[SourceQuality] = []
     rankings: list[RewardRanking] = []
@@ -110,8 +113,6 @@ def run(config: QualityConfig) -> QualityResult:
         for reward in rewards:
             sources += [SourceQuality(task=task, reward=reward, **row) for row in Q.source_summary(frames[task], reward)]
             rankings.append(_ranking(frames[task], task, reward))
-    judged = [_scores.against(frames[t], t, config.against, score_plan[t], store.path / t / S.EPISODES_FILE)
-              for t in tasks] if config.against is not None else []
     return QualityResult(store.path, plan, sources, rankings, time.perf_counter() - t0, score_plan, judged)
 
 
