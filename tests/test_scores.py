@@ -51,6 +51,8 @@ def test_a_static_episode_is_all_idle_and_a_moving_one_not():
     assert SC.get("idle").score(static) == -1.0  # stored negated: higher is better
     moving = _ep(np.full((10, 7), 0.5), eef=_line(10))
     assert SC.idle_fraction(moving) == 0.0
+    assert SC.idle_fraction(_ep(np.zeros((10, 7)), eef=_line(10))) == 0.0  # no command, but drifting
+    assert SC.idle_fraction(_ep(np.full((10, 7), 0.5), eef=np.ones((10, 3)))) == 0.0  # commanded, but blocked
     # half the transitions still: commands within ACTION_EPS and no motion; the gripper command does not count
     acts = np.zeros((11, 7))
     acts[:, -1] = 1.0
@@ -160,6 +162,10 @@ def test_bc_loglik_finds_the_operator_whose_actions_do_not_follow_the_state():
     assert np.all(np.isfinite(ll))
     assert ll[15:].max() < ll[:15].min()
     assert np.array_equal(ll, bc_loglik(states, actions, groups, LoglikConfig(hidden=32, steps=300)))  # seeded
+    # an episode is scored by a model that never saw its group: its group-mates' actions do not move its score
+    actions[1] = rng.uniform(-1, 1, size=actions[1].shape)
+    again = bc_loglik(states, actions, groups, LoglikConfig(hidden=32, steps=300))
+    assert again[0] == ll[0] and again[2] == ll[2] and again[1] != ll[1] and again[3] != ll[3]
 
 
 # --- on a store ---------------------------------------------------------------------------------------------------

@@ -89,16 +89,17 @@ def select_stage(config: Any, store: Store, task: str, stages: Any) -> tuple[str
     name = selection_name(config)
     with stages.stage("select") as note:
         have = store.task(task).get("selections", {}).get(name)
-        want = {"top": config.top, "by": config.top_by, "reward": config.reward,
+        score = getattr(config, "score", None)  # a selection by a score records no reward
+        want = {"top": config.top, "by": config.top_by, "reward": None if score else config.reward,
                 "sources": list(config.sources) if config.sources is not None else None,
-                "score": getattr(config, "score", None)}
+                "score": score}
         if have is not None and all(have.get(k) == v for k, v in want.items()) \
                 and select.stale_reason(store.task(task), name) is None:
             note.update(status="reused", detail=f"{name}: {have.get('episodes')} episodes")
             return name, store
         result = select.run(select.SelectConfig(store.path, top=config.top, by=config.top_by, reward=config.reward,
                                                 name=name, sources=config.sources, task=task,
-                                                score=getattr(config, "score", None)))
+                                                score=score))
         note["detail"] = f"{name}: {sum(t.episodes for t in result.tasks)} episodes"
     return name, Store.open(store.path)
 
