@@ -22,6 +22,7 @@ import pyarrow as pa
 
 from dtdata import quality as Q
 from dtdata import schemas as S
+from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
 
@@ -86,13 +87,15 @@ class Dataset:
         top: str | float | None = None,
         by: str = "trajectories",
         reward: str = "semi-sparse",
+        score: str | None = None,
     ) -> Selection:
         """Episodes of one task passing every filter, then (with `top`) the best share of them by return.
 
         where: an expression over episode columns (a string in `dtdata select --where`'s language, or a polars
         expression); mask: filter keys the episodes must all carry (robomimic masks or selection names);
         sources: "ph,mh" or ["ph", "mh"]; top: "10%", 0.1 or 10, taken among the filtered episodes, needing
-        `return.<reward>` from `dtdata quality`; by: "trajectories" or "steps" (DESIGN.md's two %BC rules).
+        `return.<reward>` from `dtdata quality`; by: "trajectories" or "steps" (DESIGN.md's two %BC rules);
+        score: rank by `quality.<score>` (dtdata.scores) instead of the return.
         """
         task = self._task(task)
         masks = (mask,) if isinstance(mask, str) else tuple(mask or ())
@@ -102,9 +105,10 @@ class Dataset:
         if top is not None:
             if by not in Q.TOP_BY:
                 raise ConfigError(f"by must be one of {', '.join(Q.TOP_BY)}, got {by!r}")
-            column = S.return_column(reward)
+            column = S.return_column(reward) if score is None else SC.get(score).column
             if column not in episodes.columns:
-                raise StoreError(f"has no {column}; run `dtdata quality {self.path} --reward {reward}` first",
+                how = f"--reward {reward}" if score is None else f"--score {score}"
+                raise StoreError(f"has no {column}; run `dtdata quality {self.path} {how}` first",
                                  file=self.path / task / S.EPISODES_FILE, field=column)
             episodes = Q.TOP_BY[by](episodes, column, Q.parse_top(top)) if episodes.height else episodes
         return Selection(self.store, task, episodes.sort(S.EPISODE))

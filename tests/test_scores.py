@@ -219,6 +219,10 @@ def test_quality_writes_score_columns_with_known_values(store):
     assert eps["quality.idle"].to_list() == [0.0] * 6
     assert eps["percentile.quality.length"].to_list() == [100.0, 80.0, 60.0, 40.0, 20.0, 0.0]
     assert eps["quality.bc_loglik"].is_not_null().all()
+    from dtdata.api import open_store
+
+    picked = open_store(store).select(top="50%", score="path-efficiency", task="lift")
+    assert sorted(picked.episode_ids.tolist()) == [0, 1, 2]  # straight paths first
     record = Store.open(store).task("lift")["quality_scores"]
     assert record["idle"] == {"unit": "share of steps", "sign": -1.0, "action_eps": 0.05, "motion_eps": 0.001}
     assert set(record) == set(SC.SCORES)
