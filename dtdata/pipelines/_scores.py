@@ -108,8 +108,8 @@ def _episodes_of(group: pa.Table, state_cols: Sequence[str]) -> dict[int, tuple[
     states = np.concatenate([col(c) for c in state_cols], axis=1) if state_cols else None
     out = {}
     for a, b in spans:
-        cut = (lambda x: None if x is None else x[a:b])  # noqa: E731
-        out[int(ep[a])] = (SC.EpisodeArrays(act[a:b], cut(eef), cut(obj), cut(success), cut(dense)), cut(states))
+        cut = [None if x is None else x[a:b] for x in (eef, obj, success, dense, states)]
+        out[int(ep[a])] = (SC.EpisodeArrays(act[a:b], *cut[:4]), cut[4])
     return out
 
 

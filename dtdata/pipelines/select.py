@@ -14,9 +14,9 @@ import pyarrow as pa
 
 from dtdata import quality as Q
 from dtdata import schemas as S
+from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, Transaction
-from dtdata import scores as SC
 from dtdata.pipelines import _scores
 from dtdata.pipelines import quality as quality_pipeline
 
@@ -66,8 +66,10 @@ class SelectConfig:
     @property
     def selection_name(self) -> str:
         assert self.name is not None or self.top is not None  # checked on construction
+        if self.name is not None:
+            return self.name
         default = Q.default_selection_name(self.top, self.by)  # type: ignore[arg-type]
-        return self.name or (default if self.score is None else f"{default}-{self.score}")
+        return default if self.score is None else f"{default}-{self.score}"
 
 
 @dataclass(frozen=True)
