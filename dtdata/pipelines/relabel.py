@@ -180,10 +180,11 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
     # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
     stale = [c for c in pq.read_schema(store.task_dir(task) / S.EPISODES_FILE).names
-             if c.startswith(("return.", "percentile.")) or c in ("success", "success_step")]
+             if c.startswith(("return.", "percentile.", "quality.")) or c in ("success", "success_step")]
     txn.drop_episode_columns(task, stale)
     tm_new = txn.manifest["tasks"][task]
     tm_new.pop("quality", None)
+    tm_new.pop("quality_scores", None)  # the scores (quality.*) go too: some read the rewards and success
     tm_new["rewards"].update(defs)
     tm_new["replay"] = _provenance(signals)
     return summary, shards
