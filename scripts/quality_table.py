@@ -3,7 +3,7 @@ Spearman ρ and AUROC against the MH operator tiers (better > okay > worse), and
 (BC on the top 25% of All's episodes by that score) in seeded evaluation episodes with 95% Wilson intervals.
 
     python scripts/quality_table.py OUT_DIR [--tasks lift,can] [--ph 20 --mh 30 --mg 40] [--steps 2000]
-        [--eval-episodes 50] [--no-train]
+        [--eval-episodes 50] [--no-train] [--bc-scores length,jerk,return]
 
 Writes OUT_DIR/quality_table.md and .json; prints the table as each task finishes.
 """
@@ -44,6 +44,12 @@ def percent_bc(store: Path, runs: Path, task: str, score: str | None, args: argp
     from dtdata.pipelines import train
 
     name = score or "return.semi_sparse"
+    done = runs / name / "eval.json"
+    if done.exists():  # a finished run of an earlier invocation
+        ev = json.loads(done.read_text())
+        info = json.loads((runs / name / "run.json").read_text())
+        return {"episodes": info["data"]["episodes"], "successes": ev["successes"], "of": ev["episodes"],
+                "success": ev["success_rate"], "ci95": list(ev["success_ci95"])}
     config = train.TrainPipelineConfig(
         inputs=(store,), out=runs / name, model="bc", top=0.25, score=score, task=task, steps=args.steps,
         eval_episodes=args.eval_episodes, workers=args.workers, seed=0, device="cpu")
@@ -86,6 +92,8 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--no-train", action="store_true", help="ρ and AUROC only")
+    p.add_argument("--bc-scores", default=None,
+                   help="comma-separated scores to run %%BC for (default: every score, then the return)")
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING)
     report: dict[str, Any] = {"args": {k: str(v) for k, v in vars(args).items()}, "tasks": {}}
@@ -97,7 +105,9 @@ def main() -> None:
         bc: dict[str, dict[str, Any]] = {}
         entry = {"judged": [j.__dict__ for j in judged], "bc": bc}
         report["tasks"][task] = entry
-        for score in ([] if args.no_train else [*names, None]):
+        wanted = [*names, None] if args.bc_scores is None else [
+            None if s == "return" else s for s in args.bc_scores.split(",")]
+        for score in ([] if args.no_train else wanted):
             bc[score or "return.semi_sparse"] = percent_bc(store, args.out / task / "runs", task, score, args)
             (args.out / "quality_table.json").write_text(json.dumps(report, indent=1))
         entry["seconds"] = round(time.perf_counter() - t0, 1)
