@@ -33,6 +33,14 @@ MOTION_EPS = 1e-3
 LIFT_EPS = 0.01
 #: a gripper command within ±this of 0 holds the gripper as it is (no open/close reversal)
 GRIP_EPS = 0.1
+#: where the object's position sits in `obs.object`, per task: Lift's cube_pos leads; PickPlaceCan's object
+#: observation starts with the can-to-gripper pose and holds Can_pos at 7..9. Other tasks: the first three.
+OBJECT_POSITION = {"can": (7, 10)}
+
+
+def object_position(task: str) -> slice:
+    start, stop = OBJECT_POSITION.get(task, (0, 3))
+    return slice(start, stop)
 
 
 @dataclass(frozen=True)
@@ -41,7 +49,7 @@ class EpisodeArrays:
 
     actions: np.ndarray  # [N, A], the gripper command last
     eef: np.ndarray | None = None  # [N, 3] end-effector position at s_t
-    obj: np.ndarray | None = None  # [N, >=3] object observation at s_t, its position first
+    obj: np.ndarray | None = None  # [N, 3] the object's position at s_t
     success: np.ndarray | None = None  # [N] bool, success at s_{t+1}
     dense: np.ndarray | None = None  # [N] the relabelled dense reward
 

@@ -175,7 +175,7 @@ MASKS = {"better": ["demo_0", "demo_1"], "okay": ["demo_2", "demo_3"], "worse": 
          "worse_operator_1": ["demo_4", "demo_5"]}
 
 
-def _demo(name: str, n: int, grasp: int | None, chatter: int, detour: float) -> rm.Demo:
+def _demo(name: str, n: int, grasp: int | None, chatter: int, detour: float, can: bool = False) -> rm.Demo:
     """Moves the end effector 0.3 m along x (through a detour of `detour` m along y), grasping at `grasp`."""
     acts = np.full((n, 7), 0.5)
     acts[:, -1] = -1.0
@@ -185,25 +185,41 @@ def _demo(name: str, n: int, grasp: int | None, chatter: int, detour: float) -> 
     eef = _line(n, (0, 0, 0), (0.3, 0, 0))
     eef[:, 1] = detour * np.sin(np.linspace(0, np.pi, n))
     obj = np.zeros((n, 10)) if grasp is None else _lifted_at(n, grasp)
+    if can:  # PickPlaceCan's object observation: the can-to-gripper pose (7) first, then Can_pos and Can_quat
+        obj = np.concatenate([np.full((n, 7), 0.3), obj[:, :3], np.zeros((n, 4))], axis=1)
     ds = {"actions": acts, "states": np.zeros((n, 4)), "rewards": np.zeros(n), "dones": np.zeros(n, np.int64),
           "obs/robot0_eef_pos": eef, "obs/object": obj, "obs/robot0_eef_quat": np.zeros((n, 4)),
           "obs/robot0_gripper_qpos": np.zeros((n, 2))}
     return rm.Demo(name=name, attrs={"num_samples": n, "model_file": f"<mujoco model='{name}'/>"}, datasets=ds)
 
 
-@pytest.fixture
-def store(tmp_path):
+SPEC = [(12, 11, 0, 0.0), (14, 13, 0, 0.01), (16, 15, 1, 0.05), (18, 17, 1, 0.05), (20, None, 3, 0.2),
+        (22, None, 2, 0.2)]
+
+
+def _store(tmp_path, task: str = "lift"):
     """Six MH demos, two per tier: better ones short, straight and clean; worse ones long, winding, chattering."""
-    spec = [(12, 11, 0, 0.0), (14, 13, 0, 0.01), (16, 15, 1, 0.05), (18, 17, 1, 0.05), (20, None, 3, 0.2),
-            (22, None, 2, 0.2)]
-    demos = [_demo(f"demo_{i}", *s) for i, s in enumerate(spec)]
-    meta = rm.FileMeta(root_attrs={}, data_attrs={"total": sum(s[0] for s in spec),
-                                                  "env_args": json.dumps(LIFT_ENV_ARGS)},
+    demos = [_demo(f"demo_{i}", *s, can=task == "can") for i, s in enumerate(SPEC)]
+    env_args = LIFT_ENV_ARGS | ({"env_name": "PickPlaceCan"} if task == "can" else {})
+    meta = rm.FileMeta(root_attrs={}, data_attrs={"total": sum(s[0] for s in SPEC), "env_args": json.dumps(env_args)},
                        masks={k: rm.make_mask(v) for k, v in MASKS.items()}, demo_names=[d.name for d in demos])
-    path = rm.write_file(tmp_path / "lift_mh.hdf5", meta, demos)
+    path = rm.write_file(tmp_path / f"{task}_mh.hdf5", meta, demos)
     out = convert(ConvertConfig((path,), tmp_path / "store")).store
     add_rewards(out, success_step={0: 11, 1: 13, 2: 15, 3: 17})
     return out
+
+
+@pytest.fixture
+def store(tmp_path):
+    return _store(tmp_path)
+
+
+def test_path_efficiency_reads_the_cans_position_where_pickplacecan_puts_it(tmp_path):
+    path = _store(tmp_path, "can")
+    run(QualityConfig(path, scores=("path-efficiency",)))
+    lift_like = [1.0, None, None, None, 0.0, 0.0]
+    got = Store.open(path).episodes("can").sort("episode")["quality.path_efficiency"].to_list()
+    assert got[0] == pytest.approx(1.0) and got[4:] == lift_like[4:] and 0 < got[2] < 1
 
 
 def test_quality_writes_score_columns_with_known_values(store):

@@ -79,7 +79,7 @@ def read_arrays(store: Store, task: str, defs: Sequence[SC.ScoreDef]) -> dict[in
     for entry in store.files(task):
         try:
             for group in store.iter_part_row_groups(entry["part"], cols):
-                out.update(_episodes_of(group, state_cols))
+                out.update(_episodes_of(group, state_cols, SC.object_position(task)))
         except (KeyError, pa.ArrowInvalid) as exc:
             raise StoreError(f"cannot read {', '.join(cols)} ({exc})", file=store.path / entry["part"]) from None
     return out
@@ -92,7 +92,8 @@ def _state_columns(schema: Sequence[str]) -> list[str]:
     return default or [c for c in schema if c.startswith("obs.")]
 
 
-def _episodes_of(group: pa.Table, state_cols: Sequence[str]) -> dict[int, tuple[SC.EpisodeArrays, Any]]:
+def _episodes_of(group: pa.Table, state_cols: Sequence[str],
+                 position: slice) -> dict[int, tuple[SC.EpisodeArrays, Any]]:
     ep = group[S.EPISODE].to_numpy()
     cuts = np.flatnonzero(np.diff(ep)) + 1
     spans = zip(np.r_[0, cuts], np.r_[cuts, len(ep)], strict=True)
@@ -104,6 +105,7 @@ def _episodes_of(group: pa.Table, state_cols: Sequence[str]) -> dict[int, tuple[
         return values if name in (S.SUCCESS, SC.DENSE) else values.reshape(len(values), -1)
 
     act, eef, obj = col(S.ACTION), col(SC.EEF), col(SC.OBJECT)
+    obj = None if obj is None else obj[:, position]
     success, dense = col(S.SUCCESS), col(SC.DENSE)
     states = np.concatenate([col(c) for c in state_cols], axis=1) if state_cols else None
     out = {}
