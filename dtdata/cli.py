@@ -322,16 +322,29 @@ def quality(
         "--reward", help="Reward to rank by, repeatable: a relabelled one (dense, sparse, semi-sparse) or `recorded` "
         "(the recorded reward column). Default (or all): every relabelled reward.")] = None,
     task: Annotated[str | None, typer.Option(help="Only this task (default: every task).")] = None,
+    score: Annotated[list[str] | None, typer.Option(
+        "--score", help="Quality score to compute as quality.<name>, repeatable: length, return-rate, "
+        "time-to-success, idle, jerk, path-efficiency, gripper-chatter, bc-loglik; all (every one); default: every "
+        "one the store's columns allow but the learned bc-loglik.")] = None,
+    against: Annotated[str | None, typer.Option(
+        help="Judge every score against an ordering: masks (or sources) best first, e.g. better,okay,worse, or "
+        "one numeric episodes column: Spearman ρ and AUROC, beside the length-only baseline.")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Rank episodes: return, success, success_step and percentile per episode into episodes.parquet; a table per
-    source and the rank correlations that show whether a reward ranks PH above MH above MG."""
+    source and the rank correlations that show whether a reward ranks PH above MH above MG; quality scores."""
     from dtdata.pipelines import quality as pipeline
+    from dtdata.pipelines import scoring
 
-    result = _call(lambda: pipeline.run(pipeline.QualityConfig(store, tuple(reward or ()), task)))
+    result = _call(lambda: pipeline.run(pipeline.QualityConfig(
+        store, tuple(reward or ()), task, tuple(score or ("auto",)), scoring.parse_against(against))))
     if as_json:
         _print_json(result.to_dict())
         return
+    _print_quality(result)
+
+
+def _print_quality(result: Any) -> None:
     cols = ["source", "episodes", "success", "mean length", "return p10", "return p50", "return p90", "mean pct"]
     for t, rewards in result.rewards.items():
         for r in rewards:
@@ -344,6 +357,13 @@ def quality(
                                         "ρ tier"],
                      [[k.task, k.reward, k.episodes, k.successes, _num(k.rho_success), _num(k.rho_speed),
                        _num(k.rho_tier)] for k in result.rankings]))
+    for a in result.against:
+        levels = ", ".join(f"{k} {v}" for k, v in a.levels.items()) or "a column"
+        rows = [[j.score, j.episodes, _num(j.rho), _num(j.auroc),
+                 "baseline" if j.score == "length" else {True: "yes", False: "no", None: "-"}[j.beats_baseline]]
+                for j in a.scores]
+        out.print(_table(f"{a.task}: scores against {a.ordering} ({levels}); higher score = better",
+                         ["score", "episodes", "ρ", "AUROC", "beats length"], rows))
 
 
 @app.command(name="select")
@@ -366,15 +386,20 @@ def select_episodes(
         "--mask", help="Filter key the episodes must carry (a robomimic mask such as better, or a selection); "
         "repeatable.")] = None,
     task: Annotated[str | None, typer.Option(help="Only this task (default: every task).")] = None,
+    by_score: Annotated[str | None, typer.Option(
+        help="Rank --top by this quality score (quality.<name>, computed first if missing) instead of the "
+        "return, e.g. path-efficiency or bc-loglik.")] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Select episodes (%BC's top X% by return, and/or filters) and store them as a named filter key."""
+    """Select episodes (%BC's top X% by return or a quality score, and/or filters) and store them as a named
+    filter key."""
     from dtdata import quality as lib
     from dtdata.pipelines import select as pipeline
 
     src = None if sources is None else tuple(s.strip() for s in sources.split(",") if s.strip())
     result = _call(lambda: pipeline.run(pipeline.SelectConfig(
         store, None if top is None else lib.parse_top(top), by, reward, name, where, src, tuple(mask or ()), task,
+        by_score,
     )))
     if as_json:
         _print_json(result.to_dict())
@@ -382,7 +407,8 @@ def select_episodes(
     rows = [[t.task, t.candidates, t.episodes, t.steps, ", ".join(f"{k} {v}" for k, v in t.by_source.items()),
              _num(t.min_return), _num(t.max_return)] for t in result.tasks]
     out.print(_table(f"selection {result.name}: {result.definition}",
-                     ["task", "candidates", "episodes", "steps", "by source", "min return", "max return"], rows))
+                     ["task", "candidates", "episodes", "steps", "by source", "min " + (by_score or "return"),
+                      "max " + (by_score or "return")], rows))
 
 
 # --- train / evaluate / compare -----------------------------------------------------------------------------
@@ -448,6 +474,8 @@ def train(
     select: Annotated[str | None, typer.Option(help="Train on a selection or filter key (%BC: a `dtdata select` name).")] = None,
     top: Annotated[str | None, typer.Option(help="Select the top X% by return first (e.g. 10%) and train on it.")] = None,
     by: Annotated[str, typer.Option(help="--top counts trajectories or steps.")] = "trajectories",
+    score: Annotated[str | None, typer.Option(help="--top ranks by this quality score instead of the return "
+                                              "(e.g. path-efficiency; see `dtdata quality --score`).")] = None,
     sources: Annotated[str | None, typer.Option(help="Comma-separated sources to train on (ph,mh,mg).")] = None,
     task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
     store: Annotated[Path | None, typer.Option(help="Store for HDF5 inputs (default RUN_DIR/store); reused if there.")] = None,
@@ -474,7 +502,7 @@ def train(
 
         config = pipeline.TrainPipelineConfig(
             inputs=tuple(inputs), out=out_dir, model=model, context=context, head=head, tokens=tokens, size=size,
-            reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by,
+            reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by, score=score,
             sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
             steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, eval_episodes=eval_episodes,
             eval_horizon=horizon, workers=workers,

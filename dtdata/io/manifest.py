@@ -24,6 +24,8 @@ from dtdata import schemas as S
 
 QUALITY_KEY = "quality"
 OBS_KEY = "obs"
+#: per task: quality score -> the definition its `quality.<name>` column was computed with
+SCORES_KEY = "quality_scores"
 #: the `basis.quality` of a selection is compared whole: None when a selection ranked by nothing
 RECORDED = "recorded"  # the recorded reward column, as a quality reward
 
@@ -93,13 +95,15 @@ class SelectionRecord:
     candidates: int | None = None
     candidate_steps: int | None = None
     basis: dict[str, Any] | None = None  # what it was made from: {"rows": token, "quality": ...}; None: older
+    score: str | None = None  # the quality score ranked by (then `reward` is None)
 
     @classmethod
     def of(cls, d: Mapping[str, Any]) -> SelectionRecord:
         sources = d.get("sources")
         return cls(d.get("definition", ""), int(d.get("episodes", 0)), int(d.get("steps", 0)), d.get("reward"),
                    d.get("top"), d.get("by"), d.get("where"), tuple(sources) if sources is not None else None,
-                   tuple(d.get("masks") or ()), d.get("candidates"), d.get("candidate_steps"), d.get("basis"))
+                   tuple(d.get("masks") or ()), d.get("candidates"), d.get("candidate_steps"), d.get("basis"),
+                   d.get("score"))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -161,6 +165,11 @@ class TaskMeta:
     def quality(self) -> dict[str, dict[str, Any]]:
         """reward -> the parameters its quality columns were computed with."""
         return {k: dict(v) for k, v in self._d.get(QUALITY_KEY, {}).items()}
+
+    def quality_score(self, name: str) -> dict[str, Any] | None:
+        """The definition the task's `quality.<name>` column was computed with (None: never computed)."""
+        d = self._d.get(SCORES_KEY, {}).get(name)
+        return None if d is None else dict(d)
 
     def quality_is_current(self, reward: str) -> bool:
         """Whether the quality record of a reward matches the reward's current parameters."""
@@ -277,20 +286,26 @@ class ManifestEdits:
         for reward in rewards:
             record[reward] = meta.reward_parameters(reward)
 
+    def record_quality_scores(self, task: str, definitions: Mapping[str, dict[str, Any]]) -> None:
+        """The `quality.<name>` columns of these scores were just computed, with these definitions."""
+        self._tm(task).setdefault(SCORES_KEY, {}).update({k: dict(v) for k, v in definitions.items()})
+
     def invalidate_quality(self, task: str) -> None:
-        """Forget the quality record and drop the quality columns (they were computed from replaced rewards)."""
+        """Forget the quality records and drop the quality columns: returns, percentiles and scores (computed
+        from replaced rewards; some scores read the rewards and success)."""
         self._tm(task).pop(QUALITY_KEY, None)
+        self._tm(task).pop(SCORES_KEY, None)
         names = self.episode_column_names(task)
-        stale = [c for c in names if c.startswith((S.RETURN_PREFIX, S.PERCENTILE_PREFIX))
+        stale = [c for c in names if c.startswith((S.RETURN_PREFIX, S.PERCENTILE_PREFIX, S.SCORE_PREFIX))
                  or c in (S.SUCCESS, S.SUCCESS_STEP)]
         self.drop_episode_columns(task, stale)
 
     def record_selection(self, task: str, name: str, record: SelectionRecord) -> None:
         self._tm(task).setdefault("selections", {})[name] = record.to_dict()
 
-    def selection_basis(self, task: str, reward: str | None, where: bool) -> dict[str, Any]:
+    def selection_basis(self, task: str, reward: str | None, where: bool, score: str | None = None) -> dict[str, Any]:
         """What a selection made now is made from: the task's episodes and the quality it ranks or filters by."""
-        return selection_basis(self.meta(task), reward, where)
+        return selection_basis(self.meta(task), reward, where, score)
 
     # provided by Transaction
     def episode_column_names(self, task: str) -> list[str]:  # pragma: no cover - overridden
@@ -300,8 +315,10 @@ class ManifestEdits:
         raise NotImplementedError
 
 
-def selection_basis(meta: TaskMeta, reward: str | None, where: bool) -> dict[str, Any]:
+def selection_basis(meta: TaskMeta, reward: str | None, where: bool, score: str | None = None) -> dict[str, Any]:
     quality = meta.quality
+    if score is not None and not where:
+        return {"rows": meta.rows, "quality": meta.quality_score(score)}
     return {"rows": meta.rows, "quality": quality if where else quality.get(reward) if reward else None}
 
 
@@ -310,7 +327,7 @@ def selection_stale_reason(meta: TaskMeta, name: str) -> str | None:
     record = meta.selection(name)
     if record is None or record.basis is None:
         return None
-    now = selection_basis(meta, record.reward, record.where is not None)
+    now = selection_basis(meta, record.reward, record.where is not None, record.score)
     if now["rows"] != record.basis.get("rows"):
         return "the task's episodes changed since it was made (a file was converted)"
     if now["quality"] != record.basis.get("quality"):

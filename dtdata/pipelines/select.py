@@ -14,10 +14,12 @@ import pyarrow as pa
 
 from dtdata import quality as Q
 from dtdata import schemas as S
+from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.manifest import SelectionRecord, TaskMeta, selection_stale_reason
 from dtdata.io.store import Store, Transaction
 from dtdata.pipelines import quality as quality_pipeline
+from dtdata.pipelines import scoring
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +37,11 @@ class SelectConfig:
     sources: tuple[str, ...] | None = None
     masks: tuple[str, ...] = ()  # filter keys every selected episode must carry
     task: str | None = None  # None: every task, each ranked among its own episodes
+    score: str | None = None  # rank --top by this quality score (dtdata.scores) instead of the return
 
     def __post_init__(self) -> None:
+        if self.score is not None:
+            scoring.check_rank_by(self.score, self.top)
         if self.top is not None and not (0 < self.top <= 1):
             raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
         if self.by not in Q.TOP_BY:
@@ -55,9 +60,17 @@ class SelectConfig:
             raise ConfigError("--where is empty")
 
     @property
+    def rank_column(self) -> str:
+        """The column --top ranks by: `quality.<score>` with --by-score, else `return.<reward>`."""
+        return S.return_column(self.reward) if self.score is None else SC.score_column(self.score)
+
+    @property
     def selection_name(self) -> str:
         assert self.name is not None or self.top is not None  # checked on construction
-        return self.name or Q.default_selection_name(self.top, self.by)  # type: ignore[arg-type]
+        if self.name is not None:
+            return self.name
+        default = Q.default_selection_name(self.top, self.by)  # type: ignore[arg-type]
+        return default if self.score is None else f"{default}-{self.score}"
 
 
 @dataclass(frozen=True)
@@ -111,21 +124,23 @@ def _select_task(store: Store, txn: Transaction, task: str, name: str, definitio
                          file=store.path)
     chosen = candidates
     if config.top is not None:
-        chosen = Q.TOP_BY[config.by](candidates, S.return_column(config.reward), config.top)
+        chosen = Q.TOP_BY[config.by](candidates, config.rank_column, config.top)
     # what the choice was made from: the returns ranked by (or every column, for --where)
-    txn.reads(task, columns=["*"] if config.where else [S.return_column(config.reward), Q.SOURCE])
+    txn.reads(task, columns=["*"] if config.where else [config.rank_column, Q.SOURCE])
     _write_filter_key(txn, task, episodes, chosen[S.EPISODE], name)
-    ranked_by = config.reward if config.top is not None else None
+    ranked_by = config.reward if config.top is not None and config.score is None else None
     record = SelectionRecord(
         definition=definition, episodes=chosen.height, steps=int(chosen[Q.LENGTH].sum()), reward=ranked_by,
         top=config.top, by=config.by if config.top is not None else None, where=config.where,
         sources=config.sources, masks=config.masks, candidates=candidates.height,
         candidate_steps=int(candidates[Q.LENGTH].sum()),
-        basis=txn.selection_basis(task, ranked_by, config.where is not None),
+        basis=txn.selection_basis(task, config.reward if config.top is not None else None, config.where is not None,
+                                  config.score),
+        score=config.score,
     )
     txn.record_selection(task, name, record)
     log.info("selection %s of %s: %d of %d episodes", name, task, chosen.height, candidates.height)
-    ret = S.return_column(config.reward)
+    ret = config.rank_column
     lo, hi = (chosen[ret].min(), chosen[ret].max()) if config.top is not None else (None, None)
     counts = dict(chosen.group_by(Q.SOURCE).len().sort(Q.SOURCE).iter_rows())
     return TaskSelection(task, candidates.height, record.candidate_steps or 0, chosen.height, record.steps,
@@ -135,6 +150,8 @@ def _select_task(store: Store, txn: Transaction, task: str, name: str, definitio
 def _episodes_ranked_by(store: Store, txn: Transaction, task: str, config: SelectConfig) -> pl.DataFrame:
     """The task's episodes, with current `return.<reward>` columns (computed and written here if missing)."""
     episodes = store.episodes(task)
+    if config.score is not None and config.top is not None:
+        return scoring.ranked_by_score(store, txn, task, episodes, config.score)
     if config.top is None or quality_pipeline.is_current(store.meta(task), episodes.columns, config.reward):
         return episodes
     rewards = quality_pipeline.rewards_to_compute(store, task, (config.reward,))
@@ -153,7 +170,7 @@ def config_of(store: Path, name: str, record: SelectionRecord, task: str) -> Sel
     """The select run that made a recorded selection (to make it again)."""
     return SelectConfig(store, top=record.top, by=record.by or "trajectories",
                         reward=record.reward or "semi-sparse", name=name, where=record.where,
-                        sources=record.sources or None, masks=record.masks, task=task)
+                        sources=record.sources or None, masks=record.masks, task=task, score=record.score)
 
 
 def _check_name(store: Store, task: str, name: str) -> None:
@@ -201,5 +218,6 @@ def describe(config: SelectConfig) -> str:
         return f"episodes {filters}"
     pct = Q.default_selection_name(config.top, "trajectories").removeprefix("top")
     unit = "trajectories" if config.by == "trajectories" else "steps (whole episodes)"
-    head = f"top {pct}% of {unit} by return.{config.reward.replace('-', '_')}, ties by episode id"
+    by = f"return.{config.reward.replace('-', '_')}" if config.score is None else config.rank_column
+    head = f"top {pct}% of {unit} by {by}, ties by episode id"
     return head + (f", among episodes {filters}" if filters else "")

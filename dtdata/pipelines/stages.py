@@ -120,6 +120,7 @@ def quality_stage(config: TrainPipelineConfig, store: Store, task: str, stages: 
 def selection_name(config: TrainPipelineConfig) -> str:
     """`top10`, `top10-steps`, and with --sources `top10-ph-mh`: a name per distinct selection rule."""
     name = Q.default_selection_name(config.top, config.top_by)
+    name += f"-{config.score}" if config.score else ""
     return name + ("-" + "-".join(config.sources) if config.sources else "")
 
 
@@ -133,13 +134,16 @@ def select_stage(config: TrainPipelineConfig, store: Store, task: str, stages: S
     with stages.stage("select") as note:
         meta = store.meta(task)
         have = meta.selection(name)
-        same = have is not None and (have.top, have.by, have.reward, have.sources) == (
-            config.top, config.top_by, config.reward, tuple(config.sources) if config.sources is not None else None)
+        score = config.score  # a selection by a score records no reward
+        same = have is not None and (have.top, have.by, have.reward, have.sources, have.score) == (
+            config.top, config.top_by, None if score else config.reward,
+            tuple(config.sources) if config.sources is not None else None, score)
         if have is not None and same and select.stale_reason(meta, name) is None:
             note.update(status="reused", detail=f"{name}: {have.episodes} episodes")
             return name, store
         result = select.run(select.SelectConfig(store.path, top=config.top, by=config.top_by, reward=config.reward,
-                                                name=name, sources=config.sources, task=task))
+                                                name=name, sources=config.sources, task=task,
+                                                score=score))
         note["detail"] = f"{name}: {sum(t.episodes for t in result.tasks)} episodes"
     return name, Store.open(store.path)
 

@@ -51,6 +51,7 @@ def percentile_column(name: str) -> str:
 
 RETURN_PREFIX = "return."
 PERCENTILE_PREFIX = "percentile."
+SCORE_PREFIX = "quality."  # per-episode quality scores (dtdata.scores)
 SUCCESS_STEP = "success_step"  # episodes column: the first step of success (quality)
 
 
