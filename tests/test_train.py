@@ -182,3 +182,16 @@ def test_diverging_loss_is_one_error_line(one_shot, tmp_path):
     assert res.exit_code == 1, res.output
     assert res.output.startswith("error: --lr: training ") and res.output.rstrip().endswith("try a lower lr")
     assert len(res.output.strip().splitlines()) == 1
+
+
+def test_selection_names_differ_by_rule(tmp_path):
+    """Two --top selections made by different rules never share a name (one would replace the other)."""
+    from dtdata.pipelines.stages import selection_name
+    from dtdata.pipelines.train_config import TrainPipelineConfig
+
+    base = dict(inputs=(tmp_path,), out=tmp_path / "run", top=0.25, top_by="steps")
+    names = [selection_name(TrainPipelineConfig(**base, **extra))
+             for extra in ({}, {"reward": "dense"}, {"reward": "sparse"}, {"score": "jerk"},
+                           {"reward": "dense", "sources": ("ph", "mh")})]
+    assert names == ["top25-steps", "top25-steps-dense", "top25-steps-sparse", "top25-steps-jerk",
+                     "top25-steps-dense-ph-mh"]

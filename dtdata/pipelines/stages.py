@@ -118,9 +118,13 @@ def quality_stage(config: TrainPipelineConfig, store: Store, task: str, stages: 
 
 
 def selection_name(config: TrainPipelineConfig) -> str:
-    """`top10`, `top10-steps`, and with --sources `top10-ph-mh`: a name per distinct selection rule."""
+    """`top10`, `top10-steps`, `top10-dense` (ranked by a reward other than semi-sparse), `top10-jerk` (by a
+    quality score), and with --sources `top10-ph-mh`: a name per distinct selection rule."""
     name = Q.default_selection_name(config.top, config.top_by)
-    name += f"-{config.score}" if config.score else ""
+    if config.score:
+        name += f"-{config.score}"
+    elif config.reward != TrainPipelineConfig.reward:
+        name += f"-{config.reward}"
     return name + ("-" + "-".join(config.sources) if config.sources else "")
 
 
