@@ -501,3 +501,18 @@ def replay_gripper_commands(env: Any, previous_actions: np.ndarray) -> None:
             for row in actions[:, offset + start : offset + end]:
                 gripper.format_action(row)
         offset += int(robot.action_dim)
+
+
+def load_recorded_model(env: Any, xml: str, patcher: Any) -> tuple[Any, bool]:
+    """Put a recorded model into `env`: patched in place when only numbers differ from the model `patcher` was
+    made for (no compile, so no asset paths are needed and the renderer stays), else loaded in full. Returns the
+    patcher for the next call and whether the model was loaded in full."""
+    import mujoco
+
+    from dtdata.sim.models import ModelPatcher
+
+    if patcher is not None and patcher.patch(xml):
+        mujoco.mj_resetData(patcher.model, env.sim.data._data)
+        return patcher, False
+    restore_model(env, xml)
+    return ModelPatcher(xml, env.sim.model._model), True

@@ -116,13 +116,7 @@ class Observer:
 
     def load_model(self, xml: str) -> None:
         """A recorded model into the env: patched in place when only numbers differ (the renderer stays)."""
-        import mujoco
-
-        if self._patcher is not None and self._patcher.patch(xml):
-            mujoco.mj_resetData(self._patcher.model, self.env.sim.data._data)
-            return
-        E.restore_model(self.env, xml)
-        self._patcher = ModelPatcher(xml, self.env.sim.model._model)
+        self._patcher, _ = E.load_recorded_model(self.env, xml, self._patcher)
 
     # --- per episode ----------------------------------------------------------------------------------
 

@@ -70,15 +70,9 @@ class Replayer:
 
     def load_model(self, xml: str) -> None:
         """Put a recorded model into the env: patched in place when only numbers differ, else loaded in full."""
-        import mujoco
-
-        # The patch compiles no mesh, so it needs no asset paths: the recorded XML is compared as it is.
-        if self._patcher is not None and self._patcher.patch(xml):
-            mujoco.mj_resetData(self._patcher.model, self.env.sim.data._data)
-            return
-        E.restore_model(self.env, xml)
-        self._patcher = ModelPatcher(xml, self.env.sim.model._model)
-        self._fast = FS.build(self.env, self._fast_name) if self._fast_name else None
+        self._patcher, full = E.load_recorded_model(self.env, xml, self._patcher)
+        if full:
+            self._fast = FS.build(self.env, self._fast_name) if self._fast_name else None
 
     # --- per episode ----------------------------------------------------------------------------------
 
