@@ -141,6 +141,9 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
     root = Path(__file__).resolve().parents[1]
     r: dict[str, Any] = {"hdf5_MB": images.stat().st_size / 1e6}
     r["h5py_read"] = timed([sys.executable, "-c", read], root)
+    copy = workdir / "copy.hdf5"  # what writing as many bytes costs here: a bound for any convert that writes them
+    r["file_copy"] = timed(["cp", str(images), str(copy)], root)
+    copy.unlink()
     r["convert"] = timed(_dtdata("convert", str(images), "--out", str(store)), root)
     r["relabel"] = timed(_dtdata("relabel", str(store), "--reward", "all"), root)
     r["quality"] = timed(_dtdata("quality", str(store)), root)
@@ -174,7 +177,8 @@ def bench_images(workdir: Path, demos: int = 120, scale: int = 4, seed: int = 0)
     return out
 
 
-COMMANDS = ("h5py_read", "convert", "relabel", "quality", "info", "train", "relabel_no_images")
+COMMANDS = ("h5py_read", "file_copy", "convert", "relabel", "quality", "info", "train", "relabel_no_images")
+REFERENCES = ("h5py_read", "file_copy")
 
 
 def report(r: dict[str, Any], row_group_MB: float = 128 * 2**20 / 1e6) -> str:
@@ -187,12 +191,13 @@ def report(r: dict[str, Any], row_group_MB: float = 128 * 2**20 / 1e6) -> str:
                          f"MB)" for k, s in sizes.items()), ""]
     lines += [head, "|---|" + "---|---|" * len(sizes)]
     for c in COMMANDS:
-        lines.append(f"| {c} | " + " | ".join(f"{s[c]['rss_GB']:.2f} | {s[c]['wall_s']:.1f}"
-                                             for s in sizes.values()) + " |")
+        if all(c in s for s in sizes.values()):
+            lines.append(f"| {c} | " + " | ".join(f"{s[c]['rss_GB']:.2f} | {s[c]['wall_s']:.1f}"
+                                                 for s in sizes.values()) + " |")
     lines += ["", "| target | measured | |", "|---|---|---|"]
     bound = 1.0 + row_group_MB / 1e3
     for k, s in sizes.items():
-        worst = max((c for c in COMMANDS if c != "h5py_read"), key=lambda c: s[c]["rss_GB"])
+        worst = max((c for c in COMMANDS if c not in REFERENCES and c in s), key=lambda c: s[c]["rss_GB"])
         rss = s[worst]["rss_GB"]
         lines.append(f"| {k}: peak RSS <= {bound:.2f} GB (1 GB + one row group) | {rss:.2f} GB ({worst}) | "
                      f"{'met' if rss <= bound else 'missed'} |")
@@ -201,8 +206,11 @@ def report(r: dict[str, Any], row_group_MB: float = 128 * 2**20 / 1e6) -> str:
         conv = s["h5py_read"]["wall_s"] / s["convert"]["wall_s"]
         lines.append(f"| {k}: convert speed / plain h5py read >= 0.5 | {conv:.2f} | "
                      f"{'met' if conv >= 0.5 else 'missed'} |")
+        if "file_copy" in s:  # not a target: what the disk allows a command that writes the file's bytes
+            lines.append(f"| {k}: (for scale) a plain `cp` of the HDF5 file / plain h5py read | "
+                         f"{s['h5py_read']['wall_s'] / s['file_copy']['wall_s']:.2f} | |")
     first, last = list(sizes.values())[0], list(sizes.values())[-1]
-    for c in COMMANDS[1:-1]:
+    for c in (c for c in COMMANDS[1:-1] if c not in REFERENCES):
         growth = last[c]["rss_GB"] / first[c]["rss_GB"]
         lines.append(f"| {c}: peak RSS {list(sizes)[-1]} / {list(sizes)[0]} (must not grow with the store) | "
                      f"{growth:.2f} | {'met' if growth <= 1.25 else 'missed'} |")

@@ -209,6 +209,35 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3,
     }
 
 
+def bench_relabel_scaling(workdir: Path, src: Path, scale: int = 5, repeats: int = 3) -> dict[str, Any]:
+    """dtdata relabel with 1 and 2 workers, alternating, on `src` with every demo `scale` times (300 generated
+    demos x 5 = 1500, the size of robomimic's own Lift MG file): the 2-worker ratio where replay, not the
+    start-up one process pays, is most of the run."""
+    from benchmarks.bench_images import write_image_file
+    from benchmarks.timing import alternate, ratio
+    from dtdata.pipelines.convert import ConvertConfig
+    from dtdata.pipelines.convert import run as convert
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    tiled = write_image_file(src, workdir / "data" / src.name, None, scale)
+    store = workdir / "store"
+    shutil.rmtree(store, ignore_errors=True)
+    convert(ConvertConfig((tiled,), store))
+    counts: dict[str, Any] = {}
+
+    def dtdata(workers: int) -> float:
+        counts["dtdata"] = done = dtdata_relabel(store, workdir, workers=workers)
+        return done["seconds"]
+
+    t = alternate({"dtdata_1": lambda: dtdata(1), "dtdata_2": lambda: dtdata(2)}, repeats)
+    states = counts["dtdata"]["states"]
+    for side in t.values():
+        side["states_per_s"], side["states_per_s_best"] = states / side["median"], states / side["min"]
+    scaling = ratio(t["dtdata_1"], t["dtdata_2"])
+    return {"file": src.name, "scale": scale, "episodes": counts["dtdata"]["episodes"], "states": states,
+            "repeats": repeats, **t, "scaling_2_vs_1": scaling["median"], "scaling_2_vs_1_of_best": scaling["min"]}
+
+
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--reference"]:  # one fresh process per timed run: see bench_relabel
         print(json.dumps(reference_relabel(Path(sys.argv[2]))))

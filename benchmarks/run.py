@@ -91,6 +91,22 @@ def _relabel_small_section(r: dict[str, Any]) -> list[str]:
     ]
 
 
+def _relabel_large_section(r: dict[str, Any]) -> list[str]:
+    one, two = r["dtdata_1"], r["dtdata_2"]
+    return [
+        f"The 2-worker ratio on the same file with every demo {r['scale']} times ({r['episodes']} episodes, "
+        f"{r['states']} states: the size of robomimic's own Lift MG file), where replay is most of the run; "
+        f"{r['repeats']} alternating rounds:",
+        "",
+        "| run | seconds, median | best | states/s (median) | ratio |",
+        "|---|---|---|---|---|",
+        f"| dtdata, 1 worker | {one['median']:.2f} | {one['min']:.2f} | {one['states_per_s']:,.0f} | |",
+        f"| dtdata, 2 workers | {two['median']:.2f} | {two['min']:.2f} | {two['states_per_s']:,.0f} | "
+        f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
+        "",
+    ]
+
+
 def _replay_loop_lines(loop: dict[str, Any] | None) -> list[str]:
     if not loop:
         return []
@@ -123,6 +139,10 @@ def _targets(results: dict[str, Any]) -> str:
         rows[3:3] = [(rows[0][0].replace(big, k), small["speedup_vs_robomimic"],
                       small["speedup_vs_robomimic_of_best"], 10.0),
                      (rows[2][0].replace(big, k), small["scaling_2_vs_1"], small["scaling_2_vs_1_of_best"], 1.7)]
+    large = results.get("relabel_large")
+    if large:
+        rows.insert(5 if small else 3, (f"relabel, 2 workers vs 1 ({large['episodes']} demos, robomimic's Lift MG size)",
+                                        large["scaling_2_vs_1"], large["scaling_2_vs_1_of_best"], 1.7))
     lines = ["Ratios of medians, and of minimums, over alternating rounds of both sides.", "",
              "| measure | ratio (median) | ratio (best) | target | |", "|---|---|---|---|---|"]
     for name, ratio, best, target in rows:
@@ -154,6 +174,9 @@ def _targets(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+SECTIONS = ("relabel", "relabel_small", "relabel_large", "convert", "images", "obs", "sampler", "train", "inspect")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
@@ -161,56 +184,131 @@ def main() -> None:
     parser.add_argument("--mg", type=int, default=300, help="MG episodes for the relabel benchmark")
     parser.add_argument("--mg-small", type=int, default=120,
                         help="MG episodes of the second, smaller relabel comparison (0: skip it)")
+    parser.add_argument("--mg-scale", type=int, default=5,
+                        help="2-worker scaling on the --mg file with every demo this many times (0: skip it)")
     parser.add_argument("--image-demos", type=int, default=120, help="MG episodes of the image-store benchmark (0: skip it)")
     parser.add_argument("--image-scale", type=int, default=4, help="the larger image store, as a multiple")
     parser.add_argument("--obs-mg", type=int, default=200, help="MG demos of the low-dim obs benchmark (0: skip obs)")
     parser.add_argument("--obs-image-demos", type=int, default=6, help="PH demos of the two-camera obs benchmark")
     parser.add_argument("--repeats", type=int, default=3, help="alternating rounds of each timed comparison")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes: check that the benchmarks run")
+    parser.add_argument("--only", default="",
+                        help=f"measure only these sections (comma-separated, of {', '.join(SECTIONS)}) and keep the "
+                             "others from the workdir's results.json; each section is reported with the run it "
+                             "came from")
     parser.add_argument("--from-results", type=Path, help="rewrite the report from a results.json, measuring nothing")
     args = parser.parse_args()
     if args.from_results:
         write_report(json.loads(args.from_results.read_text()), args.out, seconds=None)
         return
-    from benchmarks.bench_learn import bench_sampler, bench_train
-    from benchmarks.bench_relabel import bench_relabel
-
+    only = [x for x in args.only.split(",") if x]
+    if bad := sorted(set(only) - set(SECTIONS)):
+        parser.error(f"unknown sections {bad}; sections are {', '.join(SECTIONS)}")
+    saved = args.workdir / "results.json"
+    results: dict[str, Any] = json.loads(saved.read_text()) if only and saved.is_file() else {}
+    if only and not results:
+        parser.error(f"--only keeps the other sections from {saved}, which does not exist: run `make bench` first")
     t0 = time.time()
-    n = args.repeats
-    tiny = args.tiny
-    results: dict[str, Any] = {}
-    results["relabel"] = bench_relabel(args.workdir / "relabel", mg=3 if tiny else args.mg, repeats=n)
-    if args.mg_small > 0:  # the targets hold at both sizes: the smaller run has start-up weigh more
-        results["relabel_small"] = bench_relabel(args.workdir / "relabel-small", mg=2 if tiny else args.mg_small,
-                                                 repeats=n, full=False)
-    from benchmarks.bench_convert import bench_convert
+    run_id = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t0))
+    # a results.json from before runs were named: its full run is named by the file's time
+    results.setdefault("run", run_id if not only else
+                       time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(saved.stat().st_mtime)))
+    for name, measure in _sections(args).items():
+        if only and name not in only:
+            continue
+        started = time.time()
+        value = measure()
+        if value is not None:
+            value["measured_in"] = run_id
+            value["measured_s"] = time.time() - started
+            results[name] = value
+    if not only:
+        results["seconds"] = time.time() - t0
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    saved.write_text(json.dumps(results, indent=1, default=str))
+    write_report(results, args.out, seconds=results.get("seconds"))
+    print(args.out.read_text())
 
-    results["convert"] = bench_convert([args.workdir / "relabel" / "data" / "lift_mg.hdf5"], args.workdir, repeats=n)
-    if args.image_demos > 0:
+
+def _sections(args: argparse.Namespace) -> dict[str, Any]:
+    """Each section's measurement, in the order `make bench` runs them (None: skipped by its option)."""
+    n, tiny, work = args.repeats, args.tiny, args.workdir
+    mg_file = work / "relabel" / "data" / "lift_mg.hdf5"
+
+    def relabel() -> dict[str, Any]:
+        from benchmarks.bench_relabel import bench_relabel
+
+        return bench_relabel(work / "relabel", mg=3 if tiny else args.mg, repeats=n)
+
+    def relabel_small() -> dict[str, Any] | None:
+        from benchmarks.bench_relabel import bench_relabel
+
+        # the targets hold at both sizes: the smaller run has start-up weigh more
+        return bench_relabel(work / "relabel-small", mg=2 if tiny else args.mg_small, repeats=n, full=False) \
+            if args.mg_small > 0 else None
+
+    def relabel_large() -> dict[str, Any] | None:
+        from benchmarks.bench_relabel import bench_relabel_scaling
+
+        # the 2-worker ratio at the size of robomimic's own Lift MG file
+        return bench_relabel_scaling(work / "relabel-large", mg_file, scale=2 if tiny else args.mg_scale,
+                                     repeats=n) if args.mg_scale > 1 else None
+
+    def convert() -> dict[str, Any]:
+        from benchmarks.bench_convert import bench_convert
+
+        return bench_convert([mg_file], work, repeats=n)
+
+    def images() -> dict[str, Any] | None:
         from benchmarks.bench_images import bench_images
 
-        results["images"] = bench_images(args.workdir / "images", 2 if tiny else args.image_demos,
-                                         2 if tiny else args.image_scale)
-    if args.obs_mg > 0:
+        return bench_images(work / "images", 2 if tiny else args.image_demos, 2 if tiny else args.image_scale) \
+            if args.image_demos > 0 else None
+
+    def obs() -> dict[str, Any] | None:
         from benchmarks.bench_obs import bench_obs
 
-        results["obs"] = bench_obs(args.workdir / "obs", mg=3 if tiny else args.obs_mg,
-                                   image_demos=1 if tiny else args.obs_image_demos, repeats=n)
-    sampler_size = dict(n_episodes=10, length=30, batch_size=16) if tiny else {}
-    results["sampler"] = bench_sampler(repeats=max(n, 5) if not tiny else n, **sampler_size)
-    results["train"] = bench_train(repeats=max(n, 5) if not tiny else n,
-                                   **(dict(batch_size=4, context=4, number=1) if tiny else {}))
-    try:
-        from benchmarks.bench_inspect import bench_inspect
-    except ImportError:
-        bench_inspect = None
-    if bench_inspect is not None:
+        return bench_obs(work / "obs", mg=3 if tiny else args.obs_mg,
+                         image_demos=1 if tiny else args.obs_image_demos, repeats=n) if args.obs_mg > 0 else None
+
+    def sampler() -> dict[str, Any]:
+        from benchmarks.bench_learn import bench_sampler
+
+        size = dict(n_episodes=10, length=30, batch_size=16) if tiny else {}
+        return bench_sampler(repeats=max(n, 5) if not tiny else n, **size)
+
+    def train() -> dict[str, Any]:
+        from benchmarks.bench_learn import bench_train
+
+        return bench_train(repeats=max(n, 5) if not tiny else n,
+                           **(dict(batch_size=4, context=4, number=1) if tiny else {}))
+
+    def inspect() -> dict[str, Any] | None:
+        try:
+            from benchmarks.bench_inspect import bench_inspect
+        except ImportError:
+            return None
         size = dict(episodes=6, length=30) if tiny else {}
-        results["inspect"] = bench_inspect(args.workdir / "inspect", repeats=n, **size)
-    results["seconds"] = time.time() - t0
-    (args.workdir / "results.json").write_text(json.dumps(results, indent=1, default=str))
-    write_report(results, args.out, seconds=results["seconds"])
-    print(args.out.read_text())
+        return bench_inspect(work / "inspect", repeats=n, **size)
+
+    return {"relabel": relabel, "relabel_small": relabel_small, "relabel_large": relabel_large, "convert": convert,
+            "images": images, "obs": obs, "sampler": sampler, "train": train, "inspect": inspect}
+
+
+def _provenance(results: dict[str, Any]) -> list[str]:
+    """A line naming the sections measured in a later `--only` run than the rest, with that run."""
+    full = results.get("run")
+    later: dict[str, list[str]] = {}
+    for name in SECTIONS:
+        at = results.get(name, {}).get("measured_in") if isinstance(results.get(name), dict) else None
+        if at is not None and at != full:
+            later.setdefault(at, []).append(name)
+    if not later:
+        return []
+    runs = "; ".join(f"{', '.join(names)} at {at}" for at, names in sorted(later.items()))
+    return [f"Measured again alone, on the code of that time (`python -m benchmarks.run --only ...`, each section's "
+            f"sides still side by side): {runs}. Every other section is from the full run"
+            + (f" of {full}." if full else "."), ""]
 
 
 def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> None:
@@ -219,8 +317,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         "# Benchmarks",
         "",
         f"`make bench` on {platform.machine()}, {platform.python_version()}, "
-        f"{time.strftime('%Y-%m-%d')}; {seconds:.0f} s in all. Ratios are measured side by side in this one run.",
+        f"{results.get('run', time.strftime('%Y-%m-%d'))}; {seconds:.0f} s in all. Ratios are measured side by side "
+        "in this one run.",
         "",
+        *_provenance(results),
         "## Against the targets",
         "",
         _targets(results),
@@ -228,6 +328,7 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         _relabel_section(results["relabel"]),
         "",
         *(_relabel_small_section(results["relabel_small"]) if "relabel_small" in results else []),
+        *(_relabel_large_section(results["relabel_large"]) if "relabel_large" in results else []),
         "## Convert",
         "",
         "`dtdata convert` of the same MG file (store writes, manifest and commit included) beside a plain h5py",
@@ -261,7 +362,8 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
                      "Each command a fresh process under `/usr/bin/time -v`, on the generated Lift MG file with two",
                      "84x84x3 cameras in every step's obs, and on one that holds every demo several times;",
                      "`relabel_no_images` is relabel on the same store converted without the cameras,",
-                     "`h5py_read` a plain h5py read of every dataset of the image file (benchmarks/bench_images.py).",
+                     "`h5py_read` a plain h5py read of every dataset of the image file, `file_copy` a plain `cp` of",
+                     "it: what writing that many bytes costs on this machine's disk (benchmarks/bench_images.py).",
                      "", report(results["images"])]
     if "obs" in results:
         from benchmarks.bench_obs import section

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import mmap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,11 +36,17 @@ log = logging.getLogger(__name__)
 _MODEL_ATTR = "model_file"
 
 
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+def file_sha256(path: Path, chunk: int = 1 << 24) -> str:
+    """The file's sha256, hashed from a memory map of it (no copy of the bytes through read buffers)."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
+        try:
+            view = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except ValueError:  # an empty file cannot be mapped
+            return digest.hexdigest()
+        with view, memoryview(view) as data:
+            for lo in range(0, len(data), chunk):
+                digest.update(data[lo : lo + chunk])
     return digest.hexdigest()
 
 
@@ -205,9 +212,11 @@ class _Writers:
                                      names=[*S.STEP_KEY_COLUMNS, *self.heavy]))
 
     def close(self) -> None:
-        for w in (self.light, self.frames):
-            if w is not None:
-                w.close()
+        writers = [w for w in (self.light, self.frames) if w is not None]
+        for w in writers:  # both parts' last row groups are written at once, each by its own thread
+            w.flush()
+        for w in writers:
+            w.close()
 
     def discard(self) -> None:
         for w in (self.light, self.frames):

@@ -25,6 +25,10 @@ from dtdata.errors import StoreError
 #: On noisy 84x84 renders zstd level 1 saved half the bytes and made `convert` about three times slower;
 #: uncompressed frames also read without a decode.
 FRAMES_CODEC = "none"
+#: how the steps part (the light columns) is written: zstd, and dictionary pages only for the step keys (float
+#: columns never repeat enough: their dictionaries were given up after a page, which made writes 2x slower and
+#: files 25% larger)
+STEPS_WRITE_OPTIONS: dict[str, Any] = {"compression": "zstd", "use_dictionary": list(S.STEP_KEY_COLUMNS)}
 
 
 def frames_columns(entry: dict[str, Any]) -> list[str]:
@@ -145,7 +149,7 @@ class GroupWriter:
     def __init__(self, path: Path, schema: pa.Schema, *, max_bytes: int, max_rows: int, background: bool = False,
                  **options: Any) -> None:
         self.path, self.schema, self.max_bytes, self.max_rows = path, schema, max_bytes, max_rows
-        self.options = {"compression": "zstd", **options}
+        self.options = {**STEPS_WRITE_OPTIONS, **options}
         self.writer: pq.ParquetWriter | None = None
         self.batch: list[pa.Table] = []
         self.rows = self.bytes = 0

@@ -144,20 +144,22 @@ class RobomimicReader:
     def read_demo_unchecked(self, name: str) -> Demo:
         grp = self._h5["data"][name]
         demo = Demo(name=name, attrs=dict(grp.attrs), datasets={})
-
-        def visit(path: str, obj: h5py.HLObject) -> None:
-            if isinstance(obj, h5py.Dataset):
-                try:
-                    demo.datasets[path] = obj[()]
-                except OSError as exc:
-                    raise InputError(f"unreadable ({exc})", file=self.path, episode=name, field=path) from exc
-                if obj.attrs:
-                    demo.dataset_attrs[path] = dict(obj.attrs)
-            elif obj.attrs or len(obj) == 0:
-                demo.group_attrs[path] = dict(obj.attrs)
-
         try:
-            grp.visititems(visit)
+            paths: list[bytes] = []
+            h5py.h5o.visit(grp.id, paths.append)  # what visititems visits, in its order, without its objects
+            for raw in paths:
+                path = raw.decode()
+                oid = h5py.h5o.open(grp.id, raw)
+                n_attrs = h5py.h5o.get_info(oid).num_attrs
+                if isinstance(oid, h5py.h5d.DatasetID):
+                    try:
+                        demo.datasets[path] = _read_dataset(oid)
+                    except OSError as exc:
+                        raise InputError(f"unreadable ({exc})", file=self.path, episode=name, field=path) from exc
+                    if n_attrs:
+                        demo.dataset_attrs[path] = dict(h5py.Dataset(oid).attrs)
+                elif isinstance(oid, h5py.h5g.GroupID) and (n_attrs or oid.get_num_objs() == 0):
+                    demo.group_attrs[path] = dict(h5py.Group(oid).attrs)
         except OSError as exc:
             raise InputError(f"unreadable ({exc})", file=self.path, episode=name) from exc
         return demo
@@ -187,6 +189,18 @@ class RobomimicReader:
     def iter_demos(self) -> Iterator[Demo]:
         for name in self.meta.demo_names:
             yield self.read_demo(name)
+
+
+def _read_dataset(oid: h5py.h5d.DatasetID) -> np.ndarray:
+    """A whole dataset, as `dataset[()]` reads it; numbers straight into a fresh array (h5py's high-level
+    read costs about as much again per dataset, and a demo has dozens), anything else through h5py."""
+    dtype = oid.dtype
+    if dtype.kind not in "biuf" or dtype.metadata or oid.get_space().get_simple_extent_type() != h5py.h5s.SIMPLE:
+        return h5py.Dataset(oid)[()]
+    arr = np.empty(oid.shape, dtype=dtype)
+    if arr.size:
+        oid.read(h5py.h5s.ALL, h5py.h5s.ALL, arr)
+    return arr
 
 
 def check_demo(demo: Demo, path: Path | str) -> None:

@@ -29,7 +29,7 @@ from dtdata.errors import StoreError
 from dtdata.io import commit as C
 from dtdata.io import rebase as RB
 from dtdata.io.atomic import link_or_copy, partial_path, write_json_atomic, write_table_atomic
-from dtdata.io.layout import frames_columns, iter_file_steps
+from dtdata.io.layout import STEPS_WRITE_OPTIONS, frames_columns, iter_file_steps
 from dtdata.io.manifest import FileEntry, ManifestEdits, TaskMeta, new_manifest
 
 log = logging.getLogger(__name__)
@@ -341,7 +341,7 @@ class Transaction(ManifestEdits):
         tmp = partial_path(self.staging / "steps.parquet")
         self.touch(part.split("/", 1)[0])
         lo = 0
-        with pq.ParquetWriter(tmp, schema, compression="zstd") as writer:
+        with pq.ParquetWriter(tmp, schema, **STEPS_WRITE_OPTIONS) as writer:
             for i in range(src.num_row_groups):
                 group = src.read_row_group(i, columns=[f.name for f in keep])
                 for name, col in chunks.items():

@@ -145,11 +145,10 @@ def _begin(env: Any, ep: EpisodeRollout, obs_mode: str) -> dict[str, np.ndarray]
     the observation cache a model load leaves (sim.env.prime_observations).
     """
     from dtdata.sim import env as E
-    from dtdata.sim import memory
 
     env.rng.bit_generator.state = np.random.default_rng(ep.seed).bit_generator.state
-    env.reset()
-    memory.drop_robot_models(env)  # the hard reset compiled it again
+    with E.lean_model_builds():  # the hard reset builds the episode's model
+        env.reset()
     ep.model_xml = env.sim.model.get_xml()
     start = E.get_state(env)
     E.restore_model(env, ep.model_xml, cache=False)
@@ -212,6 +211,5 @@ def _envs(env_args: dict[str, Any], n: int) -> list[Any]:
 
         while len(envs) < n:
             envs.append(E.make_env(env_args, reward_shaping=True, seed=len(envs)))
-            memory.drop_robot_models(envs[-1])
         memory.release()  # what the model compiles left free, before the resets compile again
     return envs[:n]

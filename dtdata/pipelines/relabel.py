@@ -170,6 +170,11 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
         done += len(sh.episodes)
         if progress:
             progress(f"relabel {task}", done, eps.height)
+    results.close()  # a worker pool shuts down here
+    if config.engine == "local":
+        from dtdata.sim.replay import release_workers
+
+        release_workers()  # the envs this process built: the merge and the writes need none of them
     fidelity_rows: list[dict[str, Any]] = []
     for entry, plan in plans:  # the aggregate step: in plan order, so deterministic
         tables = [shards.read(sh.id) for sh in plan]

@@ -10,12 +10,14 @@ robosuite and MuJoCo are imported inside the functions: importing this module co
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import hashlib
 import json
 import logging
 from collections import OrderedDict
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -174,7 +176,8 @@ def make_env(
         kwargs["has_offscreen_renderer"] = False
     kwargs.update(overrides)
     try:
-        env = robosuite.make(env_name, **kwargs)
+        with lean_model_builds():
+            env = robosuite.make(env_name, **kwargs)
     except TypeError as exc:
         raise SimulationError(f"robosuite rejects the env_kwargs ({exc})", field="env_args.env_kwargs") from exc
     # robomimic turns these on for every robosuite v1 env; in 1.5 they are on already, but older
@@ -183,6 +186,43 @@ def make_env(
         if "joint_pos" in name or "eef_vel" in name:
             env.modify_observable(observable_name=name, attribute="active", modifier=True)
     return env
+
+
+@contextlib.contextmanager
+def lean_model_builds() -> Iterator[None]:
+    """Within it, robosuite builds models without the robot-only MjModel it compiles on the side.
+
+    robosuite 1.5 compiles each robot's own XML into an MjModel of its own while loading the model (on the
+    env build and on every hard reset), keeps it as `robot_model.mujoco_model` and never reads it: on a cold
+    mesh cache about 0.7 s and 44 MB per Panda, a transient on top of the env's own compile. The env's model,
+    its XML (`get_xml()`) and the simulation are untouched: that compile ran before the env's own.
+    """
+    try:
+        from robosuite.models.robots.robot_model import RobotModel
+    except ImportError:  # another robosuite layout: nothing to skip
+        yield
+        return
+    original = RobotModel.__dict__.get("set_mujoco_model")
+    if original is None:
+        yield
+        return
+
+    def keep_given(self: Any, mujoco_model: Any = None) -> None:
+        if mujoco_model is not None:
+            self.mujoco_model = mujoco_model
+
+    RobotModel.set_mujoco_model = keep_given
+    try:
+        yield
+    finally:
+        RobotModel.set_mujoco_model = original
+
+
+def hard_reset(env: Any) -> None:
+    """env.reset() with a model rebuild (robosuite's hard reset: new object sizes, a fresh compile), lean."""
+    env.hard_reset = True
+    with lean_model_builds():
+        env.reset()
 
 
 def warn_version(env_args: dict[str, Any]) -> None:
@@ -243,6 +283,8 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
 
     Equivalent to env.reset_from_xml_string(edit_model_xml(env, xml)) followed by sim.reset(). With `cache`,
     compiled models are kept by the sha256 of the processed XML, so demos sharing a model skip the compile.
+    Without it the env's current model is freed first, so a model that fails to compile leaves the env without
+    one until the next load.
     """
     import mujoco
     from robosuite.utils.binding_utils import MjSim
@@ -252,6 +294,8 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
         processed = processor(processed)
     key = hashlib.sha256(processed.encode()).hexdigest()
     model = _model_cache.get(key) if cache else None
+    if not cache:
+        env.close()  # the env's current model goes before the new one is compiled: one model at the peak
     if model is None:
         try:
             model = mujoco.MjModel.from_xml_string(processed)
@@ -264,10 +308,11 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
     else:
         _model_cache.move_to_end(key)
     # robosuite's reset_from_xml_string, with the compiled model in place of its compile step. The copy keeps
-    # the cached model clean of anything the env writes into its model (site colours, ...).
+    # a cached model clean of anything the env writes into its model (site colours, ...); an uncached one is
+    # the env's alone (no second copy of its meshes and textures at the peak).
     env.close()
     env.deterministic_reset = True
-    env.sim = MjSim(copy.copy(model))
+    env.sim = MjSim(copy.copy(model) if cache else model)
     env.sim.forward()
     env.initialize_time(env.control_freq)
     env.reset()

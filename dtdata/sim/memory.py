@@ -63,13 +63,10 @@ def release() -> None:
         libc.malloc_trim(0)
 
 
-def drop_robot_models(env) -> None:
-    """Free the robot-only MjModel each robosuite robot compiles and keeps (~44 MB for a Panda with its meshes).
+def clear_mesh_cache() -> None:
+    """Empty MuJoCo's in-process asset cache (decoded meshes and textures, ~90 MB for a Panda scene; MuJoCo
+    3.2+), which speeds later compiles of the same assets: only once no more compiles are coming."""
+    import mujoco
 
-    robosuite 1.5 compiles it while building the env (and on every hard reset) and never reads it again; the
-    env's own model is untouched.
-    """
-    for robot in getattr(env, "robots", ()):
-        model = getattr(robot, "robot_model", None)
-        if getattr(model, "mujoco_model", None) is not None:
-            model.mujoco_model = None
+    if hasattr(mujoco, "mj_clearCache"):
+        mujoco.mj_clearCache(mujoco.mj_getCache())

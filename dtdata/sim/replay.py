@@ -200,6 +200,19 @@ def prewarm(task: str, env_args: dict[str, Any], signals: frozenset[str], fideli
         _WORKER[key] = Replayer(env_args, task, signals, fidelity=fidelity)
 
 
+def release_workers() -> None:
+    """Close this process's Replayers and hand back what their envs, compiled models and MuJoCo's mesh cache
+    held: for the writes that follow the replay, which need none of it."""
+    from dtdata.sim import memory
+
+    for replayer in _WORKER.values():
+        replayer.env.close()
+    _WORKER.clear()
+    E.clear_model_cache()
+    memory.clear_mesh_cache()
+    memory.release()
+
+
 def replay_in_worker(task: str, signals: frozenset[str], fidelity: bool,
                      item: tuple[dict[str, Any], EpisodeInput]) -> EpisodeSignals:
     """One episode, in a worker that keeps one Replayer per env_args (sources of a task may differ)."""

@@ -1,7 +1,8 @@
-"""dtdata.sim.memory: glibc hands freed large blocks back, and an env without its robot-only model steps the same."""
+"""dtdata.sim.memory: glibc hands freed large blocks back; an env built without its robot-only model steps the same."""
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 
@@ -50,21 +51,28 @@ def test_bound_allocator_hands_freed_large_blocks_back():
     assert _kept("bound") < 0.1
 
 
-def test_an_env_without_its_robot_model_steps_as_before():
+def test_an_env_built_lean_steps_and_records_as_robosuite_builds_it(monkeypatch):
+    """Without the robot-only MjModel (sim.env.lean_model_builds), build, hard reset and steps are robosuite's."""
     args = E.default_env_args("lift", reward_shaping=True)
-    kept, dropped = E.make_env(args, seed=1), E.make_env(args, seed=1)
-    memory.drop_robot_models(dropped)
-    assert dropped.robots[0].robot_model.mujoco_model is None
-    assert kept.robots[0].robot_model.mujoco_model is not None
+    lean = E.make_env(args, seed=1)
+    with monkeypatch.context() as m:
+        m.setattr(E, "lean_model_builds", contextlib.nullcontext)
+        full = E.make_env(args, seed=1)
+    assert lean.robots[0].robot_model.mujoco_model is None
+    assert full.robots[0].robot_model.mujoco_model is not None  # robosuite's own build compiles it
+    assert lean.sim.model.get_xml() == full.sim.model.get_xml()
+    with E.lean_model_builds():
+        lean.reset()  # a hard reset rebuilds the model: lean again
+    full.reset()
+    assert lean.robots[0].robot_model.mujoco_model is None
+    assert lean.sim.model.get_xml() == full.sim.model.get_xml()
+    np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
     rng = np.random.default_rng(0)
-    kept.reset()
-    dropped.reset()
-    memory.drop_robot_models(dropped)  # the hard reset compiled it again
     for _ in range(10):
         action = rng.uniform(-1, 1, 7)
-        a, ra, _, _ = kept.step(action)
-        b, rb, _, _ = dropped.step(action)
+        a, ra, _, _ = lean.step(action)
+        b, rb, _, _ = full.step(action)
         assert ra == rb
         for key in a:
             np.testing.assert_array_equal(a[key], b[key])
-    np.testing.assert_array_equal(E.get_state(kept), E.get_state(dropped))
+    np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
