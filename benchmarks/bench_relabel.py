@@ -159,7 +159,10 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3,
 
     workdir.mkdir(parents=True, exist_ok=True)
     data = workdir / "data"
-    files = generate(GenerateConfig(out_dir=data, task="lift", ph=0, mh=0, mg=mg, seed=seed, workers=2)).files
+    files = {"mg": data / "lift_mg.hdf5"}
+    if _demos(files["mg"], seed) != mg:  # generation is deterministic: an earlier run's file is the same file
+        files = generate(GenerateConfig(out_dir=data, task="lift", ph=0, mh=0, mg=mg, seed=seed, workers=2)).files
+        (data / "bench.json").write_text(json.dumps({"seed": seed, "mg": mg}))
     store = workdir / "store"
     shutil.rmtree(store, ignore_errors=True)
     convert(ConvertConfig((files["mg"],), store))
@@ -207,6 +210,17 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3,
         "replay_loop": replay_loop(files["mg"], repeats),
         "profile": profile_relabel(store, workdir),
     }
+
+
+def _demos(path: Path, seed: int) -> int | None:
+    """Demos in a generated file this benchmark made with `seed` (None if there is none)."""
+    stamp = path.parent / "bench.json"
+    if not (path.is_file() and stamp.is_file()) or json.loads(stamp.read_text()).get("seed") != seed:
+        return None
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return len(f["data"])
 
 
 def bench_relabel_scaling(workdir: Path, src: Path, scale: int = 5, repeats: int = 3) -> dict[str, Any]:
