@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -137,6 +138,8 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
     images = write_image_file(mg, workdir / "lift_mg.hdf5", keys, repeat)
     plain = write_image_file(mg, workdir / "plain" / "lift_mg.hdf5", None, repeat) if repeat > 1 else mg
     store, bare, run = workdir / "store", workdir / "store-no-images", workdir / "run"
+    for old in (store, bare, run):  # every command measured on a fresh store, as a first run makes it
+        shutil.rmtree(old, ignore_errors=True)
     read = f"from benchmarks.bench_convert import plain_h5py_read; plain_h5py_read(__import__('pathlib').Path({str(images)!r}))"
     root = Path(__file__).resolve().parents[1]
     r: dict[str, Any] = {"hdf5_MB": images.stat().st_size / 1e6}

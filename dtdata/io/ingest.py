@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import mmap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,17 +35,15 @@ log = logging.getLogger(__name__)
 _MODEL_ATTR = "model_file"
 
 
-def file_sha256(path: Path, chunk: int = 1 << 24) -> str:
-    """The file's sha256, hashed from a memory map of it (no copy of the bytes through read buffers)."""
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    """The file's sha256, read through one reused buffer. (A memory map would skip the copy, but its pages count
+    in the process's resident set: a 2.7 GB file would make convert a 2.7 GB process.)"""
     digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        try:
-            view = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        except ValueError:  # an empty file cannot be mapped
-            return digest.hexdigest()
-        with view, memoryview(view) as data:
-            for lo in range(0, len(data), chunk):
-                digest.update(data[lo : lo + chunk])
+    buf = bytearray(chunk)
+    view = memoryview(buf)
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(buf):
+            digest.update(view[:n])
     return digest.hexdigest()
 
 
