@@ -132,7 +132,7 @@ def _row_groups(store: Path) -> dict[str, Any]:
     return out
 
 
-def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path) -> dict[str, Any]:
+def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path, repeats: int = 3) -> dict[str, Any]:
     """Every command on the image file that repeats `mg` `repeat` times, and relabel on its image-free twin."""
     workdir.mkdir(parents=True, exist_ok=True)
     images = write_image_file(mg, workdir / "lift_mg.hdf5", keys, repeat)
@@ -143,11 +143,24 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
     read = f"from benchmarks.bench_convert import plain_h5py_read; plain_h5py_read(__import__('pathlib').Path({str(images)!r}))"
     root = Path(__file__).resolve().parents[1]
     r: dict[str, Any] = {"hdf5_MB": images.stat().st_size / 1e6}
-    r["h5py_read"] = timed([sys.executable, "-c", read], root)
     copy = workdir / "copy.hdf5"  # what writing as many bytes costs here: a bound for any convert that writes them
-    r["file_copy"] = timed(["cp", str(images), str(copy)], root)
-    copy.unlink()
-    r["convert"] = timed(_dtdata("convert", str(images), "--out", str(store)), root)
+
+    def convert() -> dict[str, float]:
+        shutil.rmtree(store, ignore_errors=True)
+        return timed(_dtdata("convert", str(images), "--out", str(store)), root)
+
+    def file_copy() -> dict[str, float]:
+        copy.unlink(missing_ok=True)
+        return timed(["cp", str(images), str(copy)], root)
+
+    # the three the convert target compares: alternating rounds, medians (the store of the last convert stays)
+    rounds = [{"h5py_read": timed([sys.executable, "-c", read], root), "file_copy": file_copy(),
+               "convert": convert()} for _ in range(repeats)]
+    copy.unlink(missing_ok=True)
+    for name in ("h5py_read", "file_copy", "convert"):
+        walls = sorted(x[name]["wall_s"] for x in rounds)
+        r[name] = {"rss_GB": max(x[name]["rss_GB"] for x in rounds), "wall_s": walls[len(walls) // 2],
+                   "wall_s_best": walls[0]}
     r["relabel"] = timed(_dtdata("relabel", str(store), "--reward", "all"), root)
     r["quality"] = timed(_dtdata("quality", str(store)), root)
     r["info"] = timed(_dtdata("info", str(store)), root)

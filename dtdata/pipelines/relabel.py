@@ -11,6 +11,7 @@ import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from itertools import groupby
 from pathlib import Path
 from typing import Any
 
@@ -261,13 +262,17 @@ def _read_group(store: Store, sh: Shard, specs: dict[str, S.ColumnSpec]) -> tupl
 
 def _replay_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], signals: frozenset[str],
                 config: RelabelConfig, engine: Any, shas: dict[int, str]) -> Iterator[EpisodeSignals]:
-    from dtdata.sim.replay import replay_in_worker
+    from dtdata.sim import replay as RP
 
     meta = store.meta(task)
     env_of = {sh.id: meta.env_args(entry.source) for entry, sh in todo}
     inputs = shard_inputs(store, task, [sh for _, sh in todo], shas)
-    items = ((env_of[sh.id], ep) for sh, ep in inputs)
-    yield from engine.map(replay_in_worker, items, args=(task, signals, config.fidelity))
+    # one task per shard, not per episode: the pool's per-task costs (pickling, queues, futures) run in this
+    # process, on a core the workers need
+    batches = ((env_of[sh_id], [ep for _, ep in group]) for sh_id, group in groupby(inputs, lambda x: x[0].id))
+    per_episode = RP.replay_in_worker  # looked up per run: it is the unit a batch applies
+    for batch in engine.map(RP.replay_batch, batches, args=(per_episode, task, signals, config.fidelity)):
+        yield from batch
 
 
 def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:

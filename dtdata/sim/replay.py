@@ -13,6 +13,7 @@ instead of a full compile and env reset; only the observations that fidelity com
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -211,6 +212,14 @@ def release_workers() -> None:
     E.clear_model_cache()
     memory.clear_mesh_cache()
     memory.release()
+
+
+def replay_batch(per_episode: Callable[..., EpisodeSignals], task: str, signals: frozenset[str], fidelity: bool,
+                 item: tuple[dict[str, Any], list[EpisodeInput]]) -> list[EpisodeSignals]:
+    """Consecutive episodes of one env_args (a shard), each through `per_episode` (replay_in_worker), in one
+    call: one pool task per shard."""
+    env_args, eps = item
+    return [per_episode(task, signals, fidelity, (env_args, ep)) for ep in eps]
 
 
 def replay_in_worker(task: str, signals: frozenset[str], fidelity: bool,
