@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -106,7 +107,9 @@ _RSS = re.compile(r"Maximum resident set size \(kbytes\): (\d+)")
 
 
 def timed(cmd: list[str], cwd: Path) -> dict[str, float]:
-    """Peak RSS (GB) and wall time (s) of one fresh process."""
+    """Peak RSS (GB) and wall time (s) of one fresh process, started with no writes of an earlier one pending
+    (os.sync first: the disk's write-back of the last command's gigabytes would land on this one)."""
+    os.sync()
     t0 = time.perf_counter()
     proc = subprocess.run(["/usr/bin/time", "-v", *cmd], cwd=cwd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -154,8 +157,8 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
         return timed(["cp", str(images), str(copy)], root)
 
     # the three the convert target compares: alternating rounds, medians (the store of the last convert stays)
-    rounds = [{"h5py_read": timed([sys.executable, "-c", read], root), "file_copy": file_copy(),
-               "convert": convert()} for _ in range(repeats)]
+    rounds = [{"h5py_read": timed([sys.executable, "-c", read], root), "convert": convert(),
+               "file_copy": file_copy()} for _ in range(repeats)]
     copy.unlink(missing_ok=True)
     for name in ("h5py_read", "file_copy", "convert"):
         walls = sorted(x[name]["wall_s"] for x in rounds)

@@ -65,11 +65,13 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "fidelity observations from cached MuJoCo ids after MuJoCo's kinematics and collision detection only;",
         "tests hold them equal to robosuite's reward(), _check_success() and observables bit for bit. A task",
         "without one (Can) goes through robosuite. What is left: per episode, the one env.step that produces the",
-        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~3 s that one process must pay",
-        "before its first episode and that a second worker cannot share: Python and the store (~0.5 s), importing",
-        "robosuite (~0.5 s), building its env (~1.7 s: MuJoCo's first compile of the meshes ~1 s, numba's first",
-        "load ~0.6 s), and per worker the first recorded model (~0.35 s). The workers are forked after the env",
-        "build; it caps the 2-worker gain at about (S + R) / (S + R/2) for start-up S and replay R.",
+        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~2.5 s that one process must pay",
+        "before its first episode and that a second worker cannot share: Python and dtdata's imports (~0.4 s),",
+        "importing robosuite (~0.5 s), building its env (~1.2-1.6 s, most of it MuJoCo's first compile of the",
+        "meshes; robosuite's second, robot-only compile is skipped), and per worker the first recorded model",
+        "(~0.3 s); after the replay, the merge and the rewrite of the steps part. The workers are forked after",
+        "the env build and get one shard (16 episodes) per task. With start-up and writes S and replay R, the",
+        "2-worker gain is at most (S + R) / (S + R/2): it grows with the file (see the 1500-demo run below).",
         "`--no-fidelity` skips the observation comparison.",
     ])
 
