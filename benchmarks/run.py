@@ -302,7 +302,8 @@ def _provenance(results: dict[str, Any]) -> list[str]:
     full = results.get("run")
     later: dict[str, list[str]] = {}
     for name in SECTIONS:
-        at = results.get(name, {}).get("measured_in") if isinstance(results.get(name), dict) else None
+        section = results.get(name)
+        at = section.get("measured_in") if isinstance(section, dict) else None
         if at is not None and at != full:
             later.setdefault(at, []).append(name)
     if not later:

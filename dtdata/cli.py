@@ -51,6 +51,12 @@ def _print_json(obj: Any) -> None:
     sys.stdout.write(json.dumps(obj, indent=1, default=str) + "\n")
 
 
+def _print_task_rates(result: Any) -> None:
+    """A replay pipeline's result (relabel, obs) as JSON: the store, and each task's summary with its rate."""
+    _print_json({"store": str(result.store), "tasks": [
+        {**t.__dict__, "states_per_s": t.states_per_s} for t in result.tasks]})
+
+
 def _table(title: str, columns: list[str], rows: list[list[Any]]) -> Table:
     table = Table(title=title, title_justify="left")
     for i, c in enumerate(columns):
@@ -199,8 +205,7 @@ def relabel(
 
     result = _call(go)
     if as_json:
-        _print_json({"store": str(result.store), "tasks": [
-            {**t.__dict__, "states_per_s": t.states_per_s} for t in result.tasks]})
+        _print_task_rates(result)
         return
     rows = []
     for t in result.tasks:
@@ -244,8 +249,7 @@ def obs(
 
     result = _call(go)
     if as_json:
-        _print_json({"store": str(result.store), "tasks": [
-            {**t.__dict__, "states_per_s": t.states_per_s} for t in result.tasks]})
+        _print_task_rates(result)
         return
     rows = [[t.task, t.episodes, t.states, f"{t.states_per_s:,.1f}", len(t.columns), t.renderer or "-",
              len(t.blank_frames)] for t in result.tasks]
