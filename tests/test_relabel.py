@@ -15,7 +15,7 @@ from dtdata.cli import app
 from dtdata.io.store import Store
 from dtdata.pipelines.convert import ConvertConfig
 from dtdata.pipelines.convert import run as convert
-from dtdata.pipelines.relabel import RelabelConfig, run
+from dtdata.pipelines.relabel import MAX_BATCH, RelabelConfig, batch_episodes, batched, run
 from dtdata.rewards import RewardParams
 from tests.test_bad_input import snapshot
 
@@ -118,6 +118,17 @@ def test_new_parameters_replace_and_parallel_equals_serial(relabelled, tmp_path)
     assert ta.equals(tb)
     assert Store.open(a).task("lift")["rewards"]["semi-sparse"] == {"horizon": 100, "base": "sparse"}
     assert not _steps(a, ["reward.semi_sparse"]).equals(_steps(path, ["reward.semi_sparse"]))
+
+
+@pytest.mark.parametrize("episodes", [1, 7, 120, 300, 1500])
+@pytest.mark.parametrize("workers", [1, 2, 8])
+def test_pool_tasks_keep_workers_busy_to_the_end(episodes, workers):
+    size = batch_episodes(episodes, workers)
+    tasks = list(batched(range(episodes), size))
+    assert [e for t in tasks for e in t] == list(range(episodes))  # every episode once, in order
+    assert 1 <= size <= MAX_BATCH
+    # enough tasks that one worker's last task is a small tail: 8 per worker, or as many as there are episodes
+    assert len(tasks) >= min(episodes, 8 * workers) or size == MAX_BATCH
 
 
 def test_cli_summary(relabelled, tmp_path):

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from itertools import groupby
+from itertools import groupby, islice
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -29,7 +29,9 @@ from dtdata.progress import Progress
 from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
+MAX_BATCH = 16  # episodes per pool task at most (about 2k states, 0.2 s of replay)
 DIVERGED_TOL = 1e-3  # an episode whose recomputed obs differ from the recorded ones by more is flagged
 FIDELITY_PREFIX = "fidelity."
 
@@ -267,12 +269,29 @@ def _replay_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], si
     meta = store.meta(task)
     env_of = {sh.id: meta.env_args(entry.source) for entry, sh in todo}
     inputs = shard_inputs(store, task, [sh for _, sh in todo], shas)
-    # one task per shard, not per episode: the pool's per-task costs (pickling, queues, futures) run in this
-    # process, on a core the workers need
-    batches = ((env_of[sh_id], [ep for _, ep in group]) for sh_id, group in groupby(inputs, lambda x: x[0].id))
+    size = batch_episodes(sum(len(sh.episodes) for _, sh in todo), config.workers)
+    batches = ((env_of[sh_id], batch) for sh_id, group in groupby(inputs, lambda x: x[0].id)
+               for batch in batched((ep for _, ep in group), size))
     per_episode = RP.replay_in_worker  # looked up per run: it is the unit a batch applies
     for batch in engine.map(RP.replay_batch, batches, args=(per_episode, task, signals, config.fidelity)):
         yield from batch
+
+
+def batched(items: Iterable[T], size: int) -> Iterator[list[T]]:
+    it = iter(items)
+    while batch := list(islice(it, size)):
+        yield batch
+
+
+def batch_episodes(episodes: int, workers: int) -> int:
+    """Episodes per pool task (within one shard): at most MAX_BATCH, and at least 8 tasks per worker.
+
+    One task per episode spends the pool's per-task costs (pickling, queues, futures) in this process, on a
+    core the workers need; one task per 64-episode shard leaves a worker idle while the other runs the last
+    shard (300 episodes are 5 shards: 3 for one worker, 2 for the other). Small tasks keep the workers
+    finishing together.
+    """
+    return max(1, min(MAX_BATCH, episodes // (8 * max(1, workers))))
 
 
 def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:

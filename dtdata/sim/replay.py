@@ -216,8 +216,8 @@ def release_workers() -> None:
 
 def replay_batch(per_episode: Callable[..., EpisodeSignals], task: str, signals: frozenset[str], fidelity: bool,
                  item: tuple[dict[str, Any], list[EpisodeInput]]) -> list[EpisodeSignals]:
-    """Consecutive episodes of one env_args (a shard), each through `per_episode` (replay_in_worker), in one
-    call: one pool task per shard."""
+    """Consecutive episodes of one env_args (a shard or part of one), each through `per_episode`
+    (replay_in_worker), in one call: one pool task for several episodes."""
     env_args, eps = item
     return [per_episode(task, signals, fidelity, (env_args, ep)) for ep in eps]
 
