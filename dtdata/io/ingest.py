@@ -62,7 +62,7 @@ class AddedFile:
 
 
 def add_robomimic_file(txn: Transaction, reader: rm.RobomimicReader, source: str, *, task: str | None = None,
-                       sha256: str | None = None, batch_rows: int = 65_536,
+                       sha256: str | None = None, batch_rows: int = S.ROW_GROUP_ROWS,
                        row_group_bytes: int = S.ROW_GROUP_BYTES, progress: Progress | None = None) -> AddedFile:
     """Stage one robomimic file in a transaction as a file of `source` (any source: a tier, or `eval`).
 

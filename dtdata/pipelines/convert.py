@@ -32,7 +32,7 @@ class ConvertConfig:
     files: tuple[Path, ...]
     out: Path
     source: str = "auto"
-    batch_rows: int = 65_536  # a row group holds whole episodes, about this many rows at most
+    batch_rows: int = S.ROW_GROUP_ROWS  # a row group holds whole episodes, about this many rows at most
     row_group_bytes: int = S.ROW_GROUP_BYTES  # ... and at most this many bytes, unless one episode is larger
     force: bool = False  # convert files again even when the store holds them unchanged
 
