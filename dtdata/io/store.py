@@ -16,6 +16,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -328,7 +329,8 @@ class Transaction(ManifestEdits):
     def set_step_columns(self, part: str, columns: dict[str, pa.ChunkedArray | pa.Array]) -> None:
         """Rewrite one steps part with these columns added (or replaced), aligned row for row with the part.
 
-        Works a row group at a time, keeping the row groups as they were (each holds whole episodes).
+        Works a row group at a time, keeping the row groups as they were (each holds whole episodes); the next
+        group is read and decoded by a thread while this one is encoded and written (both release the GIL).
         """
         src = pq.ParquetFile(self.current(part))
         n = src.metadata.num_rows
@@ -341,9 +343,14 @@ class Transaction(ManifestEdits):
         tmp = partial_path(self.staging / "steps.parquet")
         self.touch(part.split("/", 1)[0])
         lo = 0
-        with pq.ParquetWriter(tmp, schema, **STEPS_WRITE_OPTIONS) as writer:
+        names = [f.name for f in keep]
+        with pq.ParquetWriter(tmp, schema, **STEPS_WRITE_OPTIONS) as writer, \
+                ThreadPoolExecutor(1, thread_name_prefix="dtdata-read") as reader:
+            ahead = reader.submit(src.read_row_group, 0, columns=names) if src.num_row_groups else None
             for i in range(src.num_row_groups):
-                group = src.read_row_group(i, columns=[f.name for f in keep])
+                group = ahead.result()
+                if i + 1 < src.num_row_groups:
+                    ahead = reader.submit(src.read_row_group, i + 1, columns=names)
                 for name, col in chunks.items():
                     group = group.append_column(name, col.slice(lo, group.num_rows))
                 writer.write_table(group, row_group_size=max(1, group.num_rows))
