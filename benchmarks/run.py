@@ -70,8 +70,11 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "importing robosuite (~0.5 s), building its env (~1.2-1.6 s, most of it MuJoCo's first compile of the",
         "meshes; robosuite's second, robot-only compile is skipped), and per worker the first recorded model",
         "(~0.3 s); after the replay, the merge and the rewrite of the steps part. The workers are forked after",
-        "the env build and get one shard (16 episodes) per task. With start-up and writes S and replay R, the",
-        "2-worker gain is at most (S + R) / (S + R/2): it grows with the file (see the 1500-demo run below).",
+        "the env build and take tasks of at most 16 episodes, at least 8 per worker, so that they finish",
+        "together. With start-up and writes S and replay R, the 2-worker gain is at most (S + R) / (S + R/2):",
+        "it grows with the file. On the 300-demo file S is about 3.8 s of the 1-worker run's 9 s (timeline,",
+        "one run: 2.9 s to the first episode, 0.9 s of release, rewrite and exit after the last), which caps",
+        "2 workers at about 1.4x there; at 1500 demos (below) S is a tenth of the run.",
         "`--no-fidelity` skips the observation comparison.",
     ])
 
