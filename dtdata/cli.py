@@ -474,6 +474,9 @@ def train(
     head: Annotated[str, typer.Option(help="gmm, gaussian or deterministic.")] = "gmm",
     tokens: Annotated[str, typer.Option(help="stacked (one token per step) or interleaved (R, s, a tokens).")] = "stacked",
     size: Annotated[str, typer.Option(help="small or large.")] = "small",
+    prev_action: Annotated[bool | None, typer.Option(
+        "--prev-action/--no-prev-action",
+        help="DT: the previous action among the inputs (default yes, the seed's DT).")] = None,
     reward: Annotated[str, typer.Option(help="The relabelled reward the returns-to-go sum: dense, sparse, semi-sparse.")] = "semi-sparse",
     select: Annotated[str | None, typer.Option(help="Train on a selection or filter key (%BC: a `dtdata select` name).")] = None,
     top: Annotated[str | None, typer.Option(help="Select the top X% by return first (e.g. 10%) and train on it.")] = None,
@@ -506,7 +509,7 @@ def train(
 
         config = pipeline.TrainPipelineConfig(
             inputs=tuple(inputs), out=out_dir, model=model, context=context, head=head, tokens=tokens, size=size,
-            reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by, score=score,
+            prev_action=prev_action, reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by, score=score,
             sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
             steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, eval_episodes=eval_episodes,
             eval_horizon=horizon, workers=workers,

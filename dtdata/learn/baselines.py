@@ -27,6 +27,7 @@ class ModelOptions:
     tokens: str = "stacked"
     size: str = "small"
     dropout: float = 0.1
+    prev_action: bool | None = None  # the previous action among the inputs; None: the model's own (DT yes)
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -52,12 +53,20 @@ def _bc_context(name: str, options: ModelOptions) -> int:
     return 1
 
 
+def _fixed_prev_action(name: str, options: ModelOptions, has: bool) -> bool:
+    if options.prev_action is not None and options.prev_action != has:
+        flag, other = ("--prev-action", "bc-action") if options.prev_action else ("--no-prev-action", "bc")
+        raise ValueError(f"{flag} does not apply to {name}, which {'takes' if has else 'does not take'} the previous action; "
+                         f"use --model {other}")
+    return has
+
+
 def build_dt(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig:
     context = DEFAULT_DT_CONTEXT if options.context is None else options.context
     return ModelConfig(
         context=context,
         use_rtg=True,
-        use_prev_action=True,
+        use_prev_action=True if options.prev_action is None else options.prev_action,
         use_timestep=True,
         **_common(state_dim, act_dim, options),
     )
@@ -67,7 +76,7 @@ def build_bc(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig
     return ModelConfig(
         context=_bc_context("bc", options),
         use_rtg=False,
-        use_prev_action=False,
+        use_prev_action=_fixed_prev_action("bc", options, False),
         use_timestep=False,
         **_common(state_dim, act_dim, options),
     )
@@ -77,7 +86,7 @@ def build_bc_action(state_dim: int, act_dim: int, options: ModelOptions) -> Mode
     return ModelConfig(
         context=_bc_context("bc-action", options),
         use_rtg=False,
-        use_prev_action=True,
+        use_prev_action=_fixed_prev_action("bc-action", options, True),
         use_timestep=False,
         **_common(state_dim, act_dim, options),
     )

@@ -27,6 +27,7 @@ class TrainPipelineConfig:
     tokens: str = "stacked"
     size: str = "small"
     dropout: float = 0.1
+    prev_action: bool | None = None  # None: the model's own (DT: the previous action is an input)
     reward: str = "semi-sparse"
     select: str | None = None  # a selection or filter key to train on (%BC)
     top: float | None = None  # make a top-X selection first (a fraction in (0, 1]) and train on it
@@ -88,7 +89,7 @@ class TrainPipelineConfig:
         if self.model not in MODELS:
             raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         try:
-            options = ModelOptions(self.context, self.head, self.tokens, self.size, self.dropout)
+            options = ModelOptions(self.context, self.head, self.tokens, self.size, self.dropout, self.prev_action)
             return build_model_config(self.model, state_dim, act_dim, options)
         except ValueError as exc:
             raise usage_error(exc) from None

@@ -168,6 +168,11 @@ def test_baseline_registry() -> None:
         build_model_config("bc", S, A, ModelOptions(context=5))
     with pytest.raises(ValueError, match="model must be one of dt, bc, bc-action"):
         build_model_config("iql", S, A, ModelOptions())
+    assert not build_model_config("dt", S, A, ModelOptions(prev_action=False)).use_prev_action
+    with pytest.raises(ValueError, match="--prev-action does not apply to bc, .* use --model bc-action"):
+        build_model_config("bc", S, A, ModelOptions(prev_action=True))
+    with pytest.raises(ValueError, match="--no-prev-action does not apply to bc-action, .* use --model bc"):
+        build_model_config("bc-action", S, A, ModelOptions(prev_action=False))
 
 
 def test_bc_ignores_rtg_and_prev_action() -> None:
@@ -176,3 +181,15 @@ def test_bc_ignores_rtg_and_prev_action() -> None:
     b = {k: v[:, -1:] for k, v in inputs(batch()).items()}
     other = dict(b, rtg=b["rtg"] + 3, prev_actions=-b["prev_actions"], timesteps=b["timesteps"] + 7)
     torch.testing.assert_close(policy.act(**b), policy.act(**other), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("tokens", ["stacked", "interleaved"])
+def test_dt_without_prev_action_ignores_it(tokens) -> None:
+    cfg = build_model_config("dt", S, A, ModelOptions(context=4, tokens=tokens, dropout=0.0, prev_action=False))
+    policy = Policy(cfg)
+    b = inputs(batch())
+    b = {k: v[:, -4:] for k, v in b.items()}
+    flipped = dict(b, prev_actions=-b["prev_actions"] + 0.5)
+    torch.testing.assert_close(policy.act(**b), policy.act(**flipped), rtol=0, atol=0)
+    changed = dict(b, rtg=b["rtg"] + 3)  # the returns-to-go still count
+    assert not torch.equal(policy.act(**b), policy.act(**changed))
