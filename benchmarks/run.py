@@ -65,7 +65,7 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "fidelity observations from cached MuJoCo ids after MuJoCo's kinematics and collision detection only;",
         "tests hold them equal to robosuite's reward(), _check_success() and observables bit for bit. A task",
         "without one (Can) goes through robosuite. What is left: per episode, the one env.step that produces the",
-        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~2.5 s that one process must pay",
+        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~2.5-3 s that one process must pay",
         "before its first episode and that a second worker cannot share: Python and dtdata's imports (~0.4 s),",
         "importing robosuite (~0.5 s), building its env (~1.2-1.6 s, most of it MuJoCo's first compile of the",
         "meshes; robosuite's second, robot-only compile is skipped), and per worker the first recorded model",
@@ -74,7 +74,7 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "together. With start-up and writes S and replay R, the 2-worker gain is at most (S + R) / (S + R/2):",
         "it grows with the file. On the 300-demo file S is about 3.8 s of the 1-worker run's 9 s (timeline,",
         "one run: 2.9 s to the first episode, 0.9 s of release, rewrite and exit after the last), which caps",
-        "2 workers at about 1.4x there; at 1500 demos (below) S is a tenth of the run.",
+        "2 workers at about 1.4x there; at 1500 demos (below) the replay is most of the run.",
         "`--no-fidelity` skips the observation comparison.",
     ])
 

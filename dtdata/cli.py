@@ -509,8 +509,8 @@ def train(
 
         config = pipeline.TrainPipelineConfig(
             inputs=tuple(inputs), out=out_dir, model=model, context=context, head=head, tokens=tokens, size=size,
-            prev_action=prev_action, reward=reward, select=select, top=None if top is None else parse_top(top), top_by=by, score=score,
-            sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
+            prev_action=prev_action, reward=reward, select=select, top=None if top is None else parse_top(top),
+            top_by=by, score=score, sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
             steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, eval_episodes=eval_episodes,
             eval_horizon=horizon, workers=workers,
         )

@@ -128,7 +128,7 @@ def test_pool_tasks_keep_workers_busy_to_the_end(episodes, workers):
     assert [e for t in tasks for e in t] == list(range(episodes))  # every episode once, in order
     assert 1 <= size <= MAX_BATCH
     # enough tasks that one worker's last task is a small tail: 8 per worker, or as many as there are episodes
-    assert len(tasks) >= min(episodes, 8 * workers) or size == MAX_BATCH
+    assert len(tasks) >= min(episodes, 8 * workers)
 
 
 def test_cli_summary(relabelled, tmp_path):

@@ -272,7 +272,9 @@ def _replay_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], si
     size = batch_episodes(sum(len(sh.episodes) for _, sh in todo), config.workers)
     batches = ((env_of[sh_id], batch) for sh_id, group in groupby(inputs, lambda x: x[0].id)
                for batch in batched((ep for _, ep in group), size))
-    per_episode = RP.replay_in_worker  # looked up per run: it is the unit a batch applies
+    # passed to the workers, not looked up there: a replacement set in this process (the tests' fault
+    # injection) reaches spawned and Ray workers too, by its own name
+    per_episode = RP.replay_in_worker
     for batch in engine.map(RP.replay_batch, batches, args=(per_episode, task, signals, config.fidelity)):
         yield from batch
 

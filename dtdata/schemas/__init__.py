@@ -68,9 +68,9 @@ def frames_part_path(steps_part: str) -> str:
 
 #: a row group holds whole episodes and, unless one episode alone is larger, at most this many bytes (in memory)
 ROW_GROUP_BYTES = 128 * 2**20
-#: ... and, as written by convert, about this many rows at most: a steps part's light columns take ~1 KB a step,
-#: so a group is ~16 MB, written behind the read while the next episodes are gathered (a 64k-row group was
-#: one serial write at the end, and convert's memory grew with the file up to it)
+#: ... and, as written by convert, about this many rows at most: Lift's light columns take ~1.3 KB a step, so a
+#: group is ~21 MB, written behind the read while the next episodes are gathered (a 64k-row group was one
+#: write at the end, and convert's memory grew with the file up to it)
 ROW_GROUP_ROWS = 16_384
 #: a steps column wider than this (bytes per step), or any image-shaped one, is heavy: it lives in the frames part
 HEAVY_COLUMN_BYTES = 1024
