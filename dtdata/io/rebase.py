@@ -13,15 +13,17 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
 from dtdata.io.atomic import link_or_copy, write_table_atomic
+
+if TYPE_CHECKING:  # polars is imported where a merge needs it: every writing command imports this module
+    import polars as pl
 
 _MISSING: Any = object()
 FILTER_KEYS = "filter_keys"
@@ -210,6 +212,8 @@ def _write(table: pa.Table, path: Path) -> None:
 
 def _changes(base: pl.DataFrame, other: pl.DataFrame) -> tuple[set[int], set[int], set[str]]:
     """Episodes added, removed, and columns changed (on the episodes both hold) from base to other."""
+    import polars as pl
+
     ids_b, ids_o = set(base[S.EPISODE].to_list()), set(other[S.EPISODE].to_list())
     common = pl.Series(sorted(ids_b & ids_o), dtype=pl.Int64)
     bc = base.filter(pl.col(S.EPISODE).is_in(common.implode())).sort(S.EPISODE)
@@ -220,6 +224,8 @@ def _changes(base: pl.DataFrame, other: pl.DataFrame) -> tuple[set[int], set[int
 
 
 def _frame(table: pa.Table | None, like: pa.Table) -> pl.DataFrame:
+    import polars as pl
+
     return pl.from_arrow(table if table is not None else like.schema.empty_table())  # type: ignore[return-value]
 
 
@@ -237,6 +243,8 @@ def _check_reads(base: pa.Table | None, theirs: pa.Table | None, reads: Reads) -
 
 def merge_episodes(base: pa.Table | None, ours: pa.Table, theirs: pa.Table, reads: Reads) -> pa.Table:
     """Our episode and column changes applied to their table."""
+    import polars as pl
+
     _check_reads(base, theirs, reads)
     b, o, t = _frame(base, ours), _frame(ours, ours), _frame(theirs, theirs)
     added_o, removed_o, changed_o = _changes(b, o)
@@ -268,6 +276,8 @@ def _same(o: pl.DataFrame, t: pl.DataFrame, c: str) -> bool:
 
 def _merge_keys(b: pl.DataFrame, o: pl.DataFrame, merged: pl.DataFrame) -> pl.DataFrame:
     """filter_keys: their keys, less the names we removed, plus the names we added (episode by episode)."""
+    import polars as pl
+
     before = dict(zip(b[S.EPISODE].to_list(), b[FILTER_KEYS].to_list(), strict=True))
     ours = dict(zip(o[S.EPISODE].to_list(), o[FILTER_KEYS].to_list(), strict=True))
     out = []
