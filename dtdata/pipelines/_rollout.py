@@ -147,8 +147,7 @@ def _begin(env: Any, ep: EpisodeRollout, obs_mode: str) -> dict[str, np.ndarray]
     from dtdata.sim import env as E
 
     env.rng.bit_generator.state = np.random.default_rng(ep.seed).bit_generator.state
-    with E.lean_model_builds():  # a reset with the env's own hard_reset (robosuite's default: the episode's model)
-        env.reset()
+    E.reset(env)  # with the env's own hard_reset (robosuite's default: the episode's model)
     ep.model_xml = env.sim.model.get_xml()
     start = E.get_state(env)
     E.restore_model(env, ep.model_xml, cache=False)

@@ -218,11 +218,24 @@ def lean_model_builds() -> Iterator[None]:
         RobotModel.set_mujoco_model = original
 
 
+def reset(env: Any) -> dict[str, Any]:
+    """env.reset(), at the memory of one compiled model.
+
+    A hard reset (robosuite's default) compiles a new model. robosuite frees the old simulation first only
+    for its "mujoco" renderer; with any other (its default "mjviewer" among them) both models are alive while
+    the new one compiles: on Lift about 170 MB over the env's own size. Freeing it first changes nothing else
+    (reset builds the model and the simulation anew either way).
+    """
+    if env.hard_reset and not env.deterministic_reset:
+        env._destroy_sim()
+    with lean_model_builds():
+        return env.reset()
+
+
 def hard_reset(env: Any) -> None:
     """env.reset() with a model rebuild (robosuite's hard reset: new object sizes, a fresh compile), lean."""
     env.hard_reset = True
-    with lean_model_builds():
-        env.reset()
+    reset(env)
 
 
 def warn_version(env_args: dict[str, Any]) -> None:

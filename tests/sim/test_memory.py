@@ -76,3 +76,37 @@ def test_an_env_built_lean_steps_and_records_as_robosuite_builds_it(monkeypatch)
         for key in a:
             np.testing.assert_array_equal(a[key], b[key])
     np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
+
+
+def test_a_reset_frees_the_old_model_before_compiling_the_next_and_plays_as_robosuite_resets():
+    """sim.env.reset: a hard reset compiles with the old simulation already freed (robosuite keeps it alive
+    through the compile with its default renderer); the model, state and steps are env.reset()'s."""
+    args = E.default_env_args("lift", reward_shaping=True)
+    ours, theirs = E.make_env(args, seed=3), E.make_env(args, seed=3)
+    assert ours.hard_reset and ours.renderer != "mujoco"  # the case robosuite does not free first
+    seen: list[bool] = []
+    load = ours._load_model
+
+    def spy() -> None:
+        seen.append(ours.sim is None)
+        load()
+
+    ours._load_model = spy
+    E.reset(ours)
+    with E.lean_model_builds():
+        theirs.reset()
+    assert seen == [True]
+    assert ours.sim.model.get_xml() == theirs.sim.model.get_xml()
+    np.testing.assert_array_equal(E.get_state(ours), E.get_state(theirs))
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        action = rng.uniform(-1, 1, 7)
+        a, ra, _, _ = ours.step(action)
+        b, rb, _, _ = theirs.step(action)
+        assert ra == rb
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    ours.hard_reset = False  # a soft reset keeps the simulation: nothing is freed
+    sim = ours.sim
+    E.reset(ours)
+    assert ours.sim is sim and seen == [True]
