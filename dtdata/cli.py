@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from dtdata.errors import ConfigError, DtdataError
+from dtdata.io import digest
 
 app = typer.Typer(
     name="dtdata",
@@ -113,6 +114,7 @@ def convert(
     as_json: JsonOpt = False,
 ) -> None:
     """Convert robomimic HDF5 files into a partitioned Parquet store, losslessly (unchanged files are skipped)."""
+    digest.start_all(files)  # hashing (for the skip check) overlaps the imports below
     from dtdata.pipelines import convert as pipeline
 
     with _progress(not as_json) as progress:
@@ -500,6 +502,7 @@ def train(
     as_json: JsonOpt = False,
 ) -> None:
     """Train DT or a BC baseline; given HDF5 files, convert, relabel, rank, train and evaluate in one go."""
+    digest.start_all([p for p in inputs if p.suffix.lower() in (".hdf5", ".h5")])  # overlaps the imports below
     from dtdata.pipelines import compare as compare_pipeline
     from dtdata.pipelines import train as pipeline
     from dtdata.quality import parse_top

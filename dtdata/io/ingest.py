@@ -35,18 +35,6 @@ log = logging.getLogger(__name__)
 _MODEL_ATTR = "model_file"
 
 
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    """The file's sha256, read through one reused buffer. (A memory map would skip the copy, but its pages count
-    in the process's resident set: a 2.7 GB file would make convert a 2.7 GB process.)"""
-    digest = hashlib.sha256()
-    buf = bytearray(chunk)
-    view = memoryview(buf)
-    with open(path, "rb", buffering=0) as f:
-        while n := f.readinto(buf):
-            digest.update(view[:n])
-    return digest.hexdigest()
-
-
 @dataclass(frozen=True)
 class AddedFile:
     """What `add_robomimic_file` staged: the file's task, counts, and the entry it recorded."""

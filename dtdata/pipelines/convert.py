@@ -10,14 +10,15 @@ from __future__ import annotations
 import logging
 import re
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
+from dtdata.io import digest
 from dtdata.io import robomimic as rm
-from dtdata.io.ingest import add_robomimic_file, file_sha256
+from dtdata.io.digest import file_sha256
+from dtdata.io.ingest import add_robomimic_file
 from dtdata.io.manifest import FileEntry
 from dtdata.io.store import Store
 from dtdata.progress import Progress
@@ -96,9 +97,10 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
             path = Path(path)
             t0 = time.perf_counter()
             # the content hash decides a skip only when the store holds a file of this name; otherwise it is
-            # computed beside the conversion (hashing releases the GIL) and recorded after it
-            hashing = _hash_beside(path) if path.is_file() and (config.force or not _named(store, path)) else None
-            sha = None if hashing is not None or not path.is_file() else file_sha256(path)  # else the reader says
+            # computed beside the conversion (on digest's thread, perhaps started before this command's imports)
+            # and recorded after it
+            hashing = digest.start(path) if path.is_file() and (config.force or not _named(store, path)) else None
+            sha = None if hashing is not None or not path.is_file() else digest.sha256(path)  # else the reader says
             same = None if config.force or sha is None else _unchanged(store, path, sha)
             if same is not None:
                 log.info("%s is in the store unchanged (sha256 %s): skipped", path.name, sha[:12])
@@ -127,15 +129,6 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
 
 def _named(store: Store, path: Path) -> bool:
     return any(store.meta(task).file(path.name) is not None for task in store.tasks)
-
-
-def _hash_beside(path: Path) -> Future[str]:
-    """file_sha256 of `path` in a thread of its own (it holds only its read buffer)."""
-    pool = ThreadPoolExecutor(1, thread_name_prefix="dtdata-sha256")
-    try:
-        return pool.submit(file_sha256, path)
-    finally:
-        pool.shutdown(wait=False)
 
 
 def _unchanged(store: Store, path: Path, sha: str) -> FileEntry | None:
