@@ -156,14 +156,16 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
         copy.unlink(missing_ok=True)
         return timed(["cp", str(images), str(copy)], root)
 
-    # the three the convert target compares: alternating rounds, medians (the store of the last convert stays)
-    rounds = [{"h5py_read": timed([sys.executable, "-c", read], root), "convert": convert(),
-               "file_copy": file_copy()} for _ in range(repeats)]
+    # the two the convert target compares: alternating rounds, medians (the store of the last convert stays).
+    # The plain cp, for scale only, has rounds of its own after them, so that its gigabytes of writes do not
+    # fall between the two compared.
+    rounds = [{"h5py_read": timed([sys.executable, "-c", read], root), "convert": convert()} for _ in range(repeats)]
+    copies = [{"file_copy": file_copy()} for _ in range(repeats)]
     copy.unlink(missing_ok=True)
-    for name in ("h5py_read", "file_copy", "convert"):
-        walls = sorted(x[name]["wall_s"] for x in rounds)
-        r[name] = {"rss_GB": max(x[name]["rss_GB"] for x in rounds), "wall_s": walls[len(walls) // 2],
-                   "wall_s_best": walls[0]}
+    for name, runs in (("h5py_read", rounds), ("file_copy", copies), ("convert", rounds)):
+        walls = [x[name]["wall_s"] for x in runs]
+        r[name] = {"rss_GB": max(x[name]["rss_GB"] for x in runs), "wall_s": sorted(walls)[len(walls) // 2],
+                   "wall_s_best": min(walls), "wall_s_rounds": walls}
     r["relabel"] = timed(_dtdata("relabel", str(store), "--reward", "all"), root)
     r["quality"] = timed(_dtdata("quality", str(store)), root)
     r["info"] = timed(_dtdata("info", str(store)), root)
@@ -180,7 +182,7 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
     return r
 
 
-def bench_images(workdir: Path, demos: int = 120, scale: int = 4, seed: int = 0) -> dict[str, Any]:
+def bench_images(workdir: Path, demos: int = 120, scale: int = 4, seed: int = 0, repeats: int = 5) -> dict[str, Any]:
     """The image-store table at 1x and `scale`x, with what the targets ask of it."""
     from dtdata.pipelines.generate import GenerateConfig
     from dtdata.pipelines.generate import run as generate
@@ -190,9 +192,9 @@ def bench_images(workdir: Path, demos: int = 120, scale: int = 4, seed: int = 0)
     if not mg.exists():
         generate(GenerateConfig(out_dir=workdir / "data", task="lift", ph=0, mh=0, mg=demos, seed=seed))
     keys, how = keyframes(mg)
-    out: dict[str, Any] = {"frames": how, "sizes": {}}
+    out: dict[str, Any] = {"frames": how, "repeats": repeats, "sizes": {}}
     for repeat in (1, scale):
-        out["sizes"][f"{repeat}x"] = bench_size(mg, keys, repeat, workdir / f"x{repeat}")
+        out["sizes"][f"{repeat}x"] = bench_size(mg, keys, repeat, workdir / f"x{repeat}", repeats)
     return out
 
 
@@ -213,6 +215,11 @@ def report(r: dict[str, Any], row_group_MB: float = 128 * 2**20 / 1e6) -> str:
         if all(c in s for s in sizes.values()):
             lines.append(f"| {c} | " + " | ".join(f"{s[c]['rss_GB']:.2f} | {s[c]['wall_s']:.1f}"
                                                  for s in sizes.values()) + " |")
+    for k, s in sizes.items():
+        if "wall_s_rounds" in s["convert"]:
+            lines += ["", f"{k}, each round in order (s): " + "; ".join(
+                f"{c} " + " ".join(f"{w:.2f}" for w in s[c]["wall_s_rounds"]) for c in ("h5py_read", "convert",
+                                                                                       "file_copy"))]
     lines += ["", "| target | measured | |", "|---|---|---|"]
     bound = 1.0 + row_group_MB / 1e3
     for k, s in sizes.items():

@@ -369,9 +369,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
                      "84x84x3 cameras in every step's obs, and on one that holds every demo several times;",
                      "`relabel_no_images` is relabel on the same store converted without the cameras,",
                      "`h5py_read` a plain h5py read of every dataset of the image file, `file_copy` a plain `cp` of",
-                     "it: what writing that many bytes costs on this machine's disk. Those two and `convert` alternate",
-                     "for 3 rounds (medians, peak RSS the largest); the other commands run once, on the last",
-                     "convert's store (benchmarks/bench_images.py).",
+                     "it: what writing that many bytes costs on this machine's disk. `h5py_read` and `convert`",
+                     f"alternate for {results['images'].get('repeats', 3)} rounds, then `file_copy` has as many of "
+                     "its own (medians, peak RSS the largest); the other commands run once, on the last convert's "
+                     "store (benchmarks/bench_images.py).",
                      "", report(results["images"])]
     if "obs" in results:
         from benchmarks.bench_obs import section
