@@ -502,7 +502,7 @@ def train(
     as_json: JsonOpt = False,
 ) -> None:
     """Train DT or a BC baseline; given HDF5 files, convert, relabel, rank, train and evaluate in one go."""
-    digest.start_all([p for p in inputs if p.suffix.lower() in (".hdf5", ".h5")])  # overlaps the imports below
+    digest.start_all(inputs)  # a store folder is skipped; see convert
     from dtdata.pipelines import compare as compare_pipeline
     from dtdata.pipelines import train as pipeline
     from dtdata.quality import parse_top

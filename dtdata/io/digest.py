@@ -1,7 +1,7 @@
 """Content hashes (sha256) of input files, computed on a thread of their own.
 
 hashlib releases the GIL, so a command can start hashing its inputs before its heavy libraries import
-(`start`), and its pipeline picks up the same result later (`start` again, or `sha256`): a file asked for twice
+(`start`), and its pipeline picks up the same result later (`start` again): a file asked for twice
 unchanged (same path, size, modification time and inode) is hashed once. One daemon thread hashes the files in
 the order they were asked for; a command that fails meanwhile exits without waiting for it. This module imports
 nothing heavy.
@@ -68,8 +68,3 @@ def start_all(paths: list[Path] | tuple[Path, ...]) -> None:
     for path in paths:
         if Path(path).is_file():
             start(path)
-
-
-def sha256(path: Path | str) -> str:
-    """The sha256 of `path`, waiting for a hash started earlier or computing it now."""
-    return start(path).result()

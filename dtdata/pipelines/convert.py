@@ -17,7 +17,6 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io import digest
 from dtdata.io import robomimic as rm
-from dtdata.io.digest import file_sha256
 from dtdata.io.ingest import add_robomimic_file
 from dtdata.io.manifest import FileEntry
 from dtdata.io.store import Store
@@ -25,7 +24,7 @@ from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ConvertConfig", "ConvertResult", "FileSummary", "detect_source", "file_sha256", "run"]
+__all__ = ["ConvertConfig", "ConvertResult", "FileSummary", "detect_source", "run"]
 
 
 @dataclass(frozen=True)
@@ -96,12 +95,12 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
         for path in config.files:
             path = Path(path)
             t0 = time.perf_counter()
-            # the content hash decides a skip only when the store holds a file of this name; otherwise it is
-            # computed beside the conversion (on digest's thread, perhaps started before this command's imports)
-            # and recorded after it
-            hashing = digest.start(path) if path.is_file() and (config.force or not _named(store, path)) else None
-            sha = None if hashing is not None or not path.is_file() else digest.sha256(path)  # else the reader says
-            same = None if config.force or sha is None else _unchanged(store, path, sha)
+            # the content hash (on digest's thread, perhaps started before this command's imports) decides a
+            # skip only when the store holds a file of this name; otherwise the conversion goes on beside it and
+            # it is recorded after. A path that is not a file is the reader's to report.
+            hashing = digest.start(path) if path.is_file() else None
+            sha = hashing.result() if hashing is not None and not config.force and _named(store, path) else None
+            same = None if sha is None else _unchanged(store, path, sha)
             if same is not None:
                 log.info("%s is in the store unchanged (sha256 %s): skipped", path.name, sha[:12])
                 summaries.append(FileSummary(path.name, same.task, same.source, same.episodes, same.steps, 0,
@@ -116,7 +115,7 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
                     )
                 added = add_robomimic_file(txn, reader, source, sha256=sha, batch_rows=config.batch_rows,
                                            row_group_bytes=config.row_group_bytes, progress=progress)
-                if hashing is not None:
+                if sha is None and hashing is not None:
                     txn.set_file_sha256(added.task, added.name, hashing.result())
                 summaries.append(FileSummary(added.name, added.task, added.source, added.episodes, added.steps,
                                              added.bytes_read, time.perf_counter() - t0, added.replaced))

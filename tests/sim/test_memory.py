@@ -67,15 +67,20 @@ def test_an_env_built_lean_steps_and_records_as_robosuite_builds_it(monkeypatch)
     assert lean.robots[0].robot_model.mujoco_model is None
     assert lean.sim.model.get_xml() == full.sim.model.get_xml()
     np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
+    _assert_same_steps(lean, full, 10)
+    np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
+
+
+def _assert_same_steps(a_env, b_env, n: int) -> None:
+    """`n` random actions stepped in both envs give the same rewards and observations."""
     rng = np.random.default_rng(0)
-    for _ in range(10):
+    for _ in range(n):
         action = rng.uniform(-1, 1, 7)
-        a, ra, _, _ = lean.step(action)
-        b, rb, _, _ = full.step(action)
+        a, ra, _, _ = a_env.step(action)
+        b, rb, _, _ = b_env.step(action)
         assert ra == rb
         for key in a:
             np.testing.assert_array_equal(a[key], b[key])
-    np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
 
 
 def test_a_reset_frees_the_old_model_before_compiling_the_next_and_plays_as_robosuite_resets():
@@ -98,14 +103,7 @@ def test_a_reset_frees_the_old_model_before_compiling_the_next_and_plays_as_robo
     assert seen == [True]
     assert ours.sim.model.get_xml() == theirs.sim.model.get_xml()
     np.testing.assert_array_equal(E.get_state(ours), E.get_state(theirs))
-    rng = np.random.default_rng(0)
-    for _ in range(5):
-        action = rng.uniform(-1, 1, 7)
-        a, ra, _, _ = ours.step(action)
-        b, rb, _, _ = theirs.step(action)
-        assert ra == rb
-        for key in a:
-            np.testing.assert_array_equal(a[key], b[key])
+    _assert_same_steps(ours, theirs, 5)
     ours.hard_reset = False  # a soft reset keeps the simulation: nothing is freed
     sim = ours.sim
     E.reset(ours)
