@@ -104,6 +104,7 @@ def write_image_file(src: Path, dst: Path, keys: dict[str, np.ndarray] | None, r
 
 
 _RSS = re.compile(r"Maximum resident set size \(kbytes\): (\d+)")
+_CPU = re.compile(r"(User|System) time \(seconds\): ([\d.]+)")
 
 
 def timed(cmd: list[str], cwd: Path) -> dict[str, float]:
@@ -115,7 +116,29 @@ def timed(cmd: list[str], cwd: Path) -> dict[str, float]:
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return {"rss_GB": int(_RSS.search(proc.stderr).group(1)) / 1e6, "wall_s": wall}
+    cpu = dict(_CPU.findall(proc.stderr))
+    return {"rss_GB": int(_RSS.search(proc.stderr).group(1)) / 1e6, "wall_s": wall,
+            "user_s": float(cpu["User"]), "sys_s": float(cpu["System"])}
+
+
+def memory_backing(src: Path, workdir: Path, rounds: int = 3, idle_s: float = 5.0) -> dict[str, Any]:
+    """What writing `src`'s bytes costs into memory freed just before against memory freed `idle_s` earlier.
+
+    A virtual machine that reports free memory back to its host (virtio free page reporting, a balloon) has
+    the host take it back within seconds; writing into it again faults every page in from the host. The two
+    `cp` times show how much of a write-heavy command's wall time this machine adds that way: about the same
+    on a machine whose memory stays its own."""
+    src, copy = src.resolve(), workdir.resolve() / "backing-probe.bin"
+    out: dict[str, list[float]] = {"cp_into_just_freed_s": [], f"cp_into_freed_{idle_s:.0f}s_before_s": []}
+    subprocess.run(["cp", str(src), str(copy)], check=True)  # the memory to free
+    for _ in range(rounds):
+        for key, wait in zip(out, (0.0, idle_s), strict=True):
+            copy.unlink()
+            os.sync()
+            time.sleep(wait)
+            out[key].append(timed(["cp", str(src), str(copy)], workdir)["wall_s"])
+    copy.unlink()
+    return {k: sorted(v)[len(v) // 2] for k, v in out.items()} | {"rounds": rounds}
 
 
 def _dtdata(*args: str) -> list[str]:
@@ -164,7 +187,9 @@ def bench_size(mg: Path, keys: dict[str, np.ndarray], repeat: int, workdir: Path
     copy.unlink(missing_ok=True)
     for name, runs in (("h5py_read", rounds), ("file_copy", copies), ("convert", rounds)):
         walls = [x[name]["wall_s"] for x in runs]
-        r[name] = {"rss_GB": max(x[name]["rss_GB"] for x in runs), "wall_s": sorted(walls)[len(walls) // 2],
+        mid = sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]  # the median round
+        r[name] = {"rss_GB": max(x[name]["rss_GB"] for x in runs), "wall_s": walls[mid],
+                   "user_s": runs[mid][name]["user_s"], "sys_s": runs[mid][name]["sys_s"],
                    "wall_s_best": min(walls), "wall_s_rounds": walls}
     r["relabel"] = timed(_dtdata("relabel", str(store), "--reward", "all"), root)
     r["quality"] = timed(_dtdata("quality", str(store)), root)
@@ -195,6 +220,7 @@ def bench_images(workdir: Path, demos: int = 120, scale: int = 4, seed: int = 0,
     out: dict[str, Any] = {"frames": how, "repeats": repeats, "sizes": {}}
     for repeat in (1, scale):
         out["sizes"][f"{repeat}x"] = bench_size(mg, keys, repeat, workdir / f"x{repeat}", repeats)
+    out["memory_backing"] = memory_backing(workdir / f"x{scale}" / "lift_mg.hdf5", workdir)
     return out
 
 
@@ -220,6 +246,20 @@ def report(r: dict[str, Any], row_group_MB: float = 128 * 2**20 / 1e6) -> str:
             lines += ["", f"{k}, each round in order (s): " + "; ".join(
                 f"{c} " + " ".join(f"{w:.2f}" for w in s[c]["wall_s_rounds"]) for c in ("h5py_read", "convert",
                                                                                        "file_copy"))]
+    lines += ["", "CPU seconds of the median round (user + system), beside its wall time:", "",
+              "| command | " + " | ".join(f"{k}: wall s | {k}: user s | {k}: system s" for k in sizes) + " |",
+              "|---|" + "---|---|---|" * len(sizes)]
+    for c in ("h5py_read", "convert", "file_copy"):
+        if all("user_s" in s.get(c, {}) for s in sizes.values()):
+            lines.append(f"| {c} | " + " | ".join(f"{s[c]['wall_s']:.2f} | {s[c]['user_s']:.2f} | {s[c]['sys_s']:.2f}"
+                                                 for s in sizes.values()) + " |")
+    backing = r.get("memory_backing")
+    if backing:
+        just, idle = (v for k, v in backing.items() if k != "rounds")
+        lines += ["", f"This machine's memory: a `cp` of the {list(sizes)[-1]} file into memory freed just before "
+                  f"takes {just:.2f} s, into memory freed 5 s before {idle:.2f} s (medians of {backing['rounds']}; "
+                  "`memory_backing` in benchmarks/bench_images.py). A ratio well above 1 means the host takes "
+                  "freed memory back and every command that writes pays to fault it in again."]
     lines += ["", "| target | measured | |", "|---|---|---|"]
     bound = 1.0 + row_group_MB / 1e3
     for k, s in sizes.items():

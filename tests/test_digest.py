@@ -45,27 +45,54 @@ def test_an_unreadable_file_fails_its_result_not_the_thread(tmp_path):
     assert digest.start(good).result() == hashlib.sha256(b"x").hexdigest()  # the thread goes on
 
 
-def test_a_caller_takes_over_a_hash_in_progress_and_the_thread_stops(tmp_path):
+
+def test_a_caller_takes_over_from_the_threads_last_chunk(tmp_path):
     path = tmp_path / "a.hdf5"
     data = os.urandom(10_000)
     path.write_bytes(data)
     hashing = digest.Hashing(path, chunk=1024)
-    with hashing._step_lock:
-        hashing._owner = "background"  # as the hashing thread begins it
-    for _ in range(3):
-        assert not hashing._step("background")  # three chunks hashed in the background
+    published = hashlib.sha256(b"X" * 3072)  # as if the thread had published 3 chunks (of other bytes: to tell)
+    hashing._sha, hashing._offset = published.copy(), 3072
     assert not hashing.done()
-    assert hashing.result() == hashlib.sha256(data).hexdigest()  # the rest hashed by the caller
-    assert hashing._step("background")  # the thread's next step stops it
+    published.update(data[3072:])
+    assert hashing.result() == published.hexdigest()  # went on from the published state and offset
+    hashing._run_in_background()  # the thread, coming to it now, leaves it as it is
+    assert hashing.result() == published.hexdigest()
 
 
-def test_a_hash_nobody_began_is_hashed_by_its_caller_and_skipped_by_the_thread(tmp_path):
+def test_the_thread_stops_at_its_next_chunk_once_a_caller_took_over(tmp_path):
     path = tmp_path / "a.hdf5"
-    path.write_bytes(b"abc" * 1000)
+    path.write_bytes(os.urandom(10_000))
+    hashing = digest.Hashing(path, chunk=1024)
+
+    class TakenOnThirdUse:  # the hashing's lock, taken over by a caller as the thread publishes its 2nd chunk
+        def __init__(self) -> None:
+            self.lock, self.uses = threading.Lock(), 0
+
+        def __enter__(self) -> None:
+            self.lock.acquire()
+            self.uses += 1
+            if self.uses == 3:
+                hashing._taken = True
+
+        def __exit__(self, *exc: object) -> None:
+            self.lock.release()
+
+    hashing._lock = TakenOnThirdUse()
+    hashing._run_in_background()
+    assert not hashing.done()  # left for the caller
+    assert hashing._offset == 1024  # only the first chunk was published
+
+
+def test_the_thread_publishes_its_progress_and_a_hash_it_finished_is_not_hashed_again(tmp_path):
+    path = tmp_path / "a.hdf5"
+    data = b"abc" * 1000
+    path.write_bytes(data)
     hashing = digest.Hashing(path, chunk=256)
-    assert hashing.result() == hashlib.sha256(b"abc" * 1000).hexdigest()
-    hashing._run_in_background()  # dequeued afterwards: nothing to do
-    assert hashing.result() == hashlib.sha256(b"abc" * 1000).hexdigest()
+    hashing._run_in_background()
+    assert hashing.done() and hashing._offset == len(data)
+    path.write_bytes(b"changed")  # result() reads nothing more
+    assert hashing.result() == hashlib.sha256(data).hexdigest()
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux's")

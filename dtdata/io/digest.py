@@ -3,11 +3,10 @@
 hashlib releases the GIL, so a command can start hashing its inputs before its heavy libraries import
 (`start`), and its pipeline picks up the same result later (`start` again): a file asked for twice
 unchanged (same path, size, modification time and inode) is hashed once. One daemon thread hashes the files in
-the order they were asked for, at the lowest CPU priority (on Linux), so that it only takes time the command's
-own work leaves idle: on two cores the hash of a 2.7 GB file otherwise holds back convert by about 0.7 s. A
-caller that needs a hash not finished yet (`Hashing.result`) takes it over and finishes it at its own priority,
-so a hash is never left starving behind other programs. A command that fails meanwhile exits without waiting
-for it. This module imports nothing heavy.
+the order they were asked for, at the lowest CPU priority (on Linux), so that it takes only the time the
+command's own work leaves idle. A caller that needs a hash not finished yet (`Hashing.result`) takes over from
+where the thread got to and finishes it at its own priority, so a hash never waits on a thread that other
+programs starve. A command that fails meanwhile exits without waiting for it. This module imports nothing heavy.
 """
 
 from __future__ import annotations
@@ -18,9 +17,8 @@ import queue
 import sys
 import threading
 from pathlib import Path
-from typing import BinaryIO
 
-#: bytes hashed per step: a hand-over waits for at most one step of the background thread
+#: bytes read and hashed per step
 CHUNK = 1 << 23
 
 _lock = threading.Lock()
@@ -30,19 +28,20 @@ _started: dict[tuple[str, int, int, int], Hashing] = {}
 
 
 class Hashing:
-    """The sha256 of one file, advanced a chunk at a time by the background thread or by `result`'s caller.
+    """The sha256 of one file: hashed by the background thread until a caller of `result` takes over.
 
-    (The file is read through one reused buffer. A memory map would skip the copy, but its pages count in the
-    process's resident set: a 2.7 GB file would make convert a 2.7 GB process.)
+    The thread publishes its progress (bytes hashed, and a copy of the hash state) after every chunk; a caller
+    taking over goes on from the last published chunk, and the thread drops what it was doing. Files are read
+    through one reused buffer (a memory map would skip the copy, but its pages count in the process's resident
+    set: a 2.7 GB file would make convert a 2.7 GB process).
     """
 
-    def __init__(self, path: Path, chunk: int = CHUNK) -> None:
+    def __init__(self, path: Path | str, chunk: int = CHUNK) -> None:
         self.path, self._chunk = Path(path), chunk
-        self._step_lock = threading.Lock()  # held while one chunk is hashed, by whichever thread hashes it
-        self._owner: str | None = None  # "background" or "caller" once one of them has begun
-        self._file: BinaryIO | None = None
+        self._lock = threading.Lock()
+        self._taken = False  # a caller hashes the rest
+        self._offset = 0  # bytes hashed into _sha, as the background thread last published
         self._sha = hashlib.sha256()
-        self._buf = bytearray(chunk)
         self._done = threading.Event()
         self._value: str | None = None
         self._error: BaseException | None = None
@@ -51,48 +50,64 @@ class Hashing:
         return self._done.is_set()
 
     def result(self) -> str:
-        """The hex digest; finishes the hash on this thread when the background thread has not. Raises the
-        OSError of a missing or unreadable file."""
-        with self._step_lock:
-            mine = not self._done.is_set() and self._owner != "caller"
-            if mine:
-                self._owner = "caller"  # the background thread stops before its next chunk
-        while mine and not self._step("caller"):
-            pass
+        """The hex digest; hashes what the background thread has not yet on this thread. Raises the OSError of
+        a missing or unreadable file."""
+        with self._lock:
+            take = not self._done.is_set() and not self._taken
+            if take:
+                self._taken = True
+                sha, offset = self._sha.copy(), self._offset
+        if take:
+            try:
+                value = self._hash_from(sha, offset)
+            except BaseException as exc:  # raised below, and by any other caller's result()
+                self._finish(None, exc)
+            else:
+                self._finish(value, None)
         self._done.wait()
         if self._error is not None:
             raise self._error
         assert self._value is not None
         return self._value
 
-    def _run_in_background(self) -> None:
-        with self._step_lock:
-            if self._owner is not None:  # a caller took it before it came up
-                return
-            self._owner = "background"
-        while not self._step("background"):
-            pass
+    def _hash_from(self, sha: hashlib._Hash, offset: int, publish: bool = False) -> str | None:
+        """The digest of the file from `offset` on, hashed into `sha`; with `publish` (the background thread),
+        progress is published after each chunk and None returned once a caller has taken over."""
+        buf = bytearray(self._chunk)
+        view = memoryview(buf)
+        with open(self.path, "rb", buffering=0) as f:
+            f.seek(offset)
+            while n := f.readinto(buf):
+                sha.update(view[:n])
+                offset += n
+                if publish:
+                    with self._lock:
+                        if self._taken:
+                            return None
+                        self._sha, self._offset = sha.copy(), offset
+        return sha.hexdigest()
 
-    def _step(self, who: str) -> bool:
-        """Hash one chunk as `who`; True once this thread is to stop (the hash is done, or was taken over)."""
-        with self._step_lock:
-            if self._done.is_set() or self._owner != who:
-                return True
-            try:
-                if self._file is None:
-                    self._file = open(self.path, "rb", buffering=0)  # noqa: SIM115 (closed when done)
-                n = self._file.readinto(self._buf)
-                if n:
-                    self._sha.update(memoryview(self._buf)[:n])
-                    return False
-                self._value = self._sha.hexdigest()
-            except BaseException as exc:  # the waiting command reports it
-                self._error = exc
-            if self._file is not None:
-                self._file.close()
-            self._buf = bytearray(0)
-            self._done.set()
-            return True
+    def _run_in_background(self) -> None:
+        with self._lock:
+            if self._taken or self._done.is_set():
+                return
+        try:
+            value = self._hash_from(hashlib.sha256(), 0, publish=True)
+        except OSError as exc:
+            value, error = None, exc
+        else:
+            error = None
+            if value is None:  # taken over
+                return
+        with self._lock:
+            if self._taken:  # the caller reports what it finds itself
+                return
+            self._taken = True  # no caller starts on it now
+        self._finish(value, error)
+
+    def _finish(self, value: str | None, error: BaseException | None) -> None:
+        self._value, self._error = value, error
+        self._done.set()
 
 
 def start(path: Path | str) -> Hashing:
@@ -120,8 +135,8 @@ def _work() -> None:
 
 
 def _lowest_priority() -> None:
-    """Nice 19 for this thread alone (Linux: a thread id is a process id to setpriority; elsewhere it is not, and
-    nothing is changed)."""
+    """Nice 19 for this thread alone (on Linux, where setpriority takes a thread's id; elsewhere it would name a
+    process, and nothing is changed)."""
     if sys.platform.startswith("linux"):
         try:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
