@@ -50,8 +50,8 @@ class Hashing:
         return self._done.is_set()
 
     def result(self) -> str:
-        """The hex digest; hashes what the background thread has not yet on this thread. Raises the OSError of
-        a missing or unreadable file."""
+        """The hex digest. What the background thread has not hashed yet is hashed here, on the caller's thread.
+        Raises the OSError of a missing or unreadable file."""
         with self._lock:
             take = not self._done.is_set() and not self._taken
             if take:
@@ -93,7 +93,7 @@ class Hashing:
                 return
         try:
             value = self._hash_from(hashlib.sha256(), 0, publish=True)
-        except OSError as exc:
+        except Exception as exc:  # the caller reports it; the thread goes on to the next file
             value, error = None, exc
         else:
             error = None
