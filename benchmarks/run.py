@@ -372,7 +372,9 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
                      "it: what writing that many bytes costs on this machine's disk. `h5py_read` and `convert`",
                      f"alternate for {results['images'].get('repeats', 3)} rounds, then `file_copy` has as many of "
                      "its own (medians, peak RSS the largest); the other commands run once, on the last convert's "
-                     "store (benchmarks/bench_images.py).",
+                     "store (benchmarks/bench_images.py). Nothing drops the page cache first: on a machine that",
+                     "gives freed memory back to its host (the memory line below), that makes every later write",
+                     "fault its pages in from the host again.",
                      "", report(results["images"])]
     if "obs" in results:
         from benchmarks.bench_obs import section
