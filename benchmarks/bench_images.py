@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -128,17 +129,23 @@ def memory_backing(src: Path, workdir: Path, rounds: int = 3, idle_s: float = 5.
     the host take it back within seconds; writing into it again faults every page in from the host. The two
     `cp` times show how much of a write-heavy command's wall time this machine adds that way: about the same
     on a machine whose memory stays its own."""
+    from benchmarks.timing import alternate
+
     src, copy = src.resolve(), workdir.resolve() / "backing-probe.bin"
-    out: dict[str, list[float]] = {"cp_into_just_freed_s": [], f"cp_into_freed_{idle_s:.0f}s_before_s": []}
     subprocess.run(["cp", str(src), str(copy)], check=True)  # the memory to free
-    for _ in range(rounds):
-        for key, wait in zip(out, (0.0, idle_s), strict=True):
+
+    def cp_after(wait: float) -> Callable[[], float]:
+        def side() -> float:
             copy.unlink()
             os.sync()
             time.sleep(wait)
-            out[key].append(timed(["cp", str(src), str(copy)], workdir)["wall_s"])
+            return timed(["cp", str(src), str(copy)], workdir)["wall_s"]
+        return side
+
+    runs = alternate({"just_freed": cp_after(0.0), "freed_before": cp_after(idle_s)}, rounds)
     copy.unlink()
-    return {k: sorted(v)[len(v) // 2] for k, v in out.items()} | {"rounds": rounds}
+    return {"just_freed_s": runs["just_freed"]["median"], "freed_before_s": runs["freed_before"]["median"],
+            "idle_s": idle_s, "rounds": rounds}
 
 
 def _dtdata(*args: str) -> list[str]:
@@ -255,9 +262,9 @@ def report(r: dict[str, Any], row_group_MB: float = 128 * 2**20 / 1e6) -> str:
                                                  for s in sizes.values()) + " |")
     backing = r.get("memory_backing")
     if backing:
-        just, idle = (v for k, v in backing.items() if k != "rounds")
         lines += ["", f"This machine's memory: a `cp` of the {list(sizes)[-1]} file into memory freed just before "
-                  f"takes {just:.2f} s, into memory freed 5 s before {idle:.2f} s (medians of {backing['rounds']}; "
+                  f"takes {backing['just_freed_s']:.2f} s, into memory freed {backing['idle_s']:.0f} s before "
+                  f"{backing['freed_before_s']:.2f} s (medians of {backing['rounds']}; "
                   "`memory_backing` in benchmarks/bench_images.py). A ratio well above 1 means the host takes "
                   "freed memory back and every command that writes pays to fault it in again."]
     lines += ["", "| target | measured | |", "|---|---|---|"]

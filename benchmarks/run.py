@@ -373,8 +373,8 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
                      f"alternate for {results['images'].get('repeats', 3)} rounds, then `file_copy` has as many of "
                      "its own (medians, peak RSS the largest); the other commands run once, on the last convert's "
                      "store (benchmarks/bench_images.py). Nothing drops the page cache first: on a machine that",
-                     "gives freed memory back to its host (the memory line below), that makes every later write",
-                     "fault its pages in from the host again.",
+                     "gives freed memory back to its host, that hands it all to the host, and later writes fault it",
+                     "back in (the memory line below measures what that costs).",
                      "", report(results["images"])]
     if "obs" in results:
         from benchmarks.bench_obs import section

@@ -39,7 +39,7 @@ class Hashing:
     def __init__(self, path: Path | str, chunk: int = CHUNK) -> None:
         self.path, self._chunk = Path(path), chunk
         self._lock = threading.Lock()
-        self._taken = False  # a caller hashes the rest
+        self._taken = False  # one side (the thread or a caller) finishes it: set before it is done
         self._offset = 0  # bytes hashed into _sha, as the background thread last published
         self._sha = hashlib.sha256()
         self._done = threading.Event()
@@ -53,7 +53,7 @@ class Hashing:
         """The hex digest. What the background thread has not hashed yet is hashed here, on the caller's thread.
         Raises the OSError of a missing or unreadable file."""
         with self._lock:
-            take = not self._done.is_set() and not self._taken
+            take = not self._taken
             if take:
                 self._taken = True
                 sha, offset = self._sha.copy(), self._offset
@@ -89,20 +89,16 @@ class Hashing:
 
     def _run_in_background(self) -> None:
         with self._lock:
-            if self._taken or self._done.is_set():
+            if self._taken:
                 return
         try:
-            value = self._hash_from(hashlib.sha256(), 0, publish=True)
+            value, error = self._hash_from(hashlib.sha256(), 0, publish=True), None
         except Exception as exc:  # the caller reports it; the thread goes on to the next file
             value, error = None, exc
-        else:
-            error = None
-            if value is None:  # taken over
-                return
         with self._lock:
-            if self._taken:  # the caller reports what it finds itself
+            if self._taken:  # a caller took over (and reports what it finds itself)
                 return
-            self._taken = True  # no caller starts on it now
+            self._taken = True
         self._finish(value, error)
 
     def _finish(self, value: str | None, error: BaseException | None) -> None:

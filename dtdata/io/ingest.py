@@ -50,13 +50,13 @@ class AddedFile:
 
 
 def add_robomimic_file(txn: Transaction, reader: rm.RobomimicReader, source: str, *, task: str | None = None,
-                       sha256: str | None = None, batch_rows: int = S.ROW_GROUP_ROWS,
-                       row_group_bytes: int = S.ROW_GROUP_BYTES, progress: Progress | None = None) -> AddedFile:
+                       batch_rows: int = S.ROW_GROUP_ROWS, row_group_bytes: int = S.ROW_GROUP_BYTES,
+                       progress: Progress | None = None) -> AddedFile:
     """Stage one robomimic file in a transaction as a file of `source` (any source: a tier, or `eval`).
 
     A file of the same name already there is replaced (its episodes, parts and models dropped). The task's
     relabelled rewards are dropped (the task gained episodes) and its selections go stale. `task` defaults to
-    the store's task of the file's env; `sha256`, the file's content hash, lets a later convert skip it.
+    the store's task of the file's env. (convert records the file's content hash in the entry afterwards.)
     """
     meta, path = reader.meta, reader.path
     task = task or S.task_of(meta.env_args["env_name"])
@@ -104,8 +104,6 @@ def add_robomimic_file(txn: Transaction, reader: rm.RobomimicReader, source: str
         raise
     txn.set_next_episode(next_id)
     entry = _file_entry(meta, path, source, part, len(ep_rows), steps)
-    if sha256 is not None:
-        entry["sha256"] = sha256
     if writers is not None and writers.heavy:
         entry["frames"] = {"part": S.frames_part_path(part), "columns": writers.heavy}
     txn.add_file(task, entry)

@@ -113,9 +113,9 @@ def run(config: ConvertConfig, progress: Progress | None = None) -> ConvertResul
                         "cannot tell the source tier (ph, mh or mg) from the file name or its masks; pass --source",
                         file=path,
                     )
-                added = add_robomimic_file(txn, reader, source, sha256=sha, batch_rows=config.batch_rows,
+                added = add_robomimic_file(txn, reader, source, batch_rows=config.batch_rows,
                                            row_group_bytes=config.row_group_bytes, progress=progress)
-                if sha is None and hashing is not None:
+                if hashing is not None:  # done already when it decided the skip
                     txn.set_file_sha256(added.task, added.name, hashing.result())
                 summaries.append(FileSummary(added.name, added.task, added.source, added.episodes, added.steps,
                                              added.bytes_read, time.perf_counter() - t0, added.replaced))
