@@ -478,7 +478,7 @@ def train(
     size: Annotated[str, typer.Option(help="small or large.")] = "small",
     prev_action: Annotated[bool | None, typer.Option(
         "--prev-action/--no-prev-action",
-        help="DT: the previous action among the inputs (default yes, the seed's DT).")] = None,
+        help="DT: the previous action among the inputs (default no; yes is the seed's layout).")] = None,
     reward: Annotated[str, typer.Option(help="The relabelled reward the returns-to-go sum: dense, sparse, semi-sparse.")] = "semi-sparse",
     select: Annotated[str | None, typer.Option(help="Train on a selection or filter key (%BC: a `dtdata select` name).")] = None,
     top: Annotated[str | None, typer.Option(help="Select the top X% by return first (e.g. 10%) and train on it.")] = None,

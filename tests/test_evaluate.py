@@ -153,21 +153,23 @@ def test_target_return_as_a_number(run_dir, evaluated, tmp_path):
     assert result.target_return == 123.5 and result.rows[0]["target_return"] == 123.5
 
 
-def test_bc_rollouts_do_not_depend_on_workers(run_dir, tmp_path):
-    """Seeds fix the episodes whatever the worker count: the same episodes one worker or two (up to float
-    rounding: a batch of one env and a batch of two go through different matrix kernels)."""
-    bc = tmp_path / "bc"
-    store = json.loads((run_dir / "run.json").read_text())["resolved"]["store"]
-    T.run(T.TrainPipelineConfig(inputs=(Path(store),), out=bc, model="bc", steps=5, batch_size=8, device="cpu",
-                                eval_episodes=0))
-    one = E.run(E.EvaluateConfig(bc, episodes=2, horizon=8, seed=0))
-    actions_one = Store.open(bc / "rollouts").read_steps("lift", ["action"])["action"].to_pylist()
-    two = E.run(E.EvaluateConfig(bc, episodes=2, horizon=8, seed=0, workers=2, envs_per_worker=1))
-    actions_two = Store.open(bc / "rollouts").read_steps("lift", ["action"])["action"].to_pylist()
-    assert [r["seed"] for r in two.rows] == [0, 1]
-    for a, b in zip(one.rows, two.rows, strict=True):
-        assert a["length"] == b["length"] and a["return"] == pytest.approx(b["return"], rel=1e-6)
-    np.testing.assert_allclose(actions_one, actions_two, atol=1e-5)
+def test_rollouts_do_not_depend_on_how_episodes_are_split(run_dir, tmp_path):
+    """An episode is the same bit for bit whichever chunk, worker count or batch it was played in: one chunk of
+    three envs, chunks of two and one, three worker processes of one env each (the DT's window slides past K)."""
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json"))
+    splits = [dict(workers=1, envs_per_worker=3), dict(workers=1, envs_per_worker=2),
+              dict(workers=2, envs_per_worker=1)]
+    played = []
+    for split in splits:
+        result = E.run(E.EvaluateConfig(copy, episodes=3, horizon=HORIZON, seed=0, **split))
+        steps = Store.open(copy / "rollouts").read_steps("lift", ["episode", "step", "action", "rtg"])
+        steps = steps.sort_by([("episode", "ascending"), ("step", "ascending")])
+        played.append((result.rows, steps["action"].to_pylist(), steps["rtg"].to_pylist()))
+    assert [r["seed"] for r in played[0][0]] == [0, 1, 2]
+    assert max(r["length"] for r in played[0][0]) > 3  # past the context K = 3
+    for other in played[1:]:
+        assert other == played[0]  # rows (returns, lengths, successes), every action and return-to-go: ==
 
 
 @pytest.mark.parametrize(

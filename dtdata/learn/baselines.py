@@ -1,6 +1,8 @@
 """The model registry: a model name (`dtdata train --model`) -> a function building its ModelConfig.
 
-- `dt`: the Decision Transformer, conditioned on returns-to-go and the previous action, K = the user's context.
+- `dt`: the Decision Transformer, conditioned on returns-to-go, K = the user's context. The previous action is
+  an input only with `--prev-action` (the seed's layout): with it the model learns to copy a_{t-1}, which
+  broke Can (DT-3 2% with it, 54% without, RESULTS.md).
 - `bc`: naive behaviour cloning, state only (no RTG, no previous action, no timestep), K = 1. It is the same
   transformer with a one-step window, so it shares heads, trainer and checkpoints with DT; with K = 1 the
   attention reduces to a per-token linear map, which makes it a residual MLP over the state.
@@ -27,7 +29,7 @@ class ModelOptions:
     tokens: str = "stacked"
     size: str = "small"
     dropout: float = 0.1
-    prev_action: bool | None = None  # the previous action among the inputs; None: the model's own (DT yes)
+    prev_action: bool | None = None  # the previous action among the inputs; None: the model's own (DT no)
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -66,7 +68,7 @@ def build_dt(state_dim: int, act_dim: int, options: ModelOptions) -> ModelConfig
     return ModelConfig(
         context=context,
         use_rtg=True,
-        use_prev_action=True if options.prev_action is None else options.prev_action,
+        use_prev_action=bool(options.prev_action),
         use_timestep=True,
         **_common(state_dim, act_dim, options),
     )

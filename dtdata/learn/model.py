@@ -48,7 +48,7 @@ class ModelConfig:
     dropout: float = 0.1
     tokens: str = "stacked"
     use_rtg: bool = True
-    use_prev_action: bool = True
+    use_prev_action: bool = False
     # Learned embedding of the step within the episode (DT); when False a position-in-window embedding
     # gives the order instead, so the policy does not see absolute time (naive BC is state only).
     use_timestep: bool = True

@@ -1,8 +1,13 @@
 """Policy rollouts in robosuite, the per-worker part of `dtdata evaluate`.
 
 `rollout_seeds(spec, seeds)` (module level, so process pools can run it) plays one episode per seed, all of
-them side by side: one env per episode, one `policy.act` per step for every env still running. The worker
-keeps its policy and envs between calls.
+them side by side: one env per episode, stepped together. The worker keeps its policy and envs between calls.
+
+An episode's actions depend on that episode alone, bit for bit, whatever the worker count, engine or chunk it
+was played in: each episode's action comes from a `policy.act` call of its own window (batch 1, one thread).
+A batched call is not batch-invariant on CPU (matrix kernels and vectorised tails change with the batch's
+shape and an episode's row in it: ~1e-9 in an action, 69.93 vs 70.14 in one 500-step return), and the cost
+of the separate calls is small beside the simulator's step (BENCHMARKS.md, evaluation).
 
 Episodes are set up the way `dtdata generate` records them: the env's generator is reseeded in place (it
 reaches every sampler holding it), the hard reset builds the episode's model, and the episode then runs on
@@ -90,13 +95,8 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> 
     `actor`, if given, chooses the actions in place of the checkpoint's policy (same `act(**window)` call,
     same windows); the checkpoint still gives the context, normalisation and return-to-go scale.
     """
-    import torch
-
-    from dtdata.learn.model import INPUT_KEYS
     from dtdata.learn.windows import RolloutContext
 
-    if os.environ.get("OMP_NUM_THREADS") == "1":  # a pool worker: one core each
-        torch.set_num_threads(1)
     policy, meta = _policy(spec.checkpoint, spec.device)
     policy = policy if actor is None else actor
     cfg = meta.model_config
@@ -113,8 +113,7 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> 
         states = np.stack([_state_vector(o, spec.obs_keys) if o is not None else np.zeros(width) for o in obs])
         window = ctx.observe(states)  # [n, K, ...]: the windows of every env, built as in training
         idx = np.flatnonzero(live)
-        batch = {k: torch.from_numpy(getattr(window, k)[idx]).to(spec.device) for k in INPUT_KEYS}
-        chosen = policy.act(**batch).cpu().numpy()  # [len(idx), A]
+        chosen = act_each(policy, window, idx, spec.device)  # [len(idx), A]
         actions = np.zeros((n, cfg.act_dim), np.float32)
         received = np.zeros(n, np.float64)
         for j, i in enumerate(idx):
@@ -131,6 +130,25 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> 
         ctx.record(actions, received)
     log.info("played seeds %s: %d of %d succeeded", seeds, sum(e.succeeded for e in episodes), n)
     return episodes
+
+
+def act_each(policy: Any, window: Any, idx: np.ndarray, device: str = "cpu") -> np.ndarray:
+    """The action of each window in `idx`, each from a call of its own (batch 1) on one thread: [len(idx), A].
+
+    The same window gives the same action bit for bit, whichever other episodes are being played beside it.
+    """
+    import torch
+
+    from dtdata.learn.model import INPUT_KEYS
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a kernel's split over threads may change its sums' order
+    try:
+        rows = [policy.act(**{k: torch.from_numpy(getattr(window, k)[i : i + 1]).to(device) for k in INPUT_KEYS})
+                for i in idx]
+    finally:
+        torch.set_num_threads(threads)
+    return torch.cat(rows).cpu().numpy() if rows else np.zeros((0, window.prev_actions.shape[-1]), np.float32)
 
 
 def _state_vector(obs: dict[str, np.ndarray], keys: tuple[str, ...]) -> np.ndarray:

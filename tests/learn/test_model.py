@@ -14,7 +14,9 @@ S, A, K, B = 5, 3, 6, 4
 
 
 def tiny(**overrides) -> ModelConfig:
-    cfg = dict(state_dim=S, act_dim=A, context=K, d_model=32, n_layer=2, n_head=4, d_ff=64, dropout=0.0)
+    # the previous action on, so that every token layout's widest embedding is under test
+    cfg = dict(state_dim=S, act_dim=A, context=K, d_model=32, n_layer=2, n_head=4, d_ff=64, dropout=0.0,
+               use_prev_action=True)
     return ModelConfig(**{**cfg, **overrides})
 
 
@@ -155,7 +157,7 @@ def test_baseline_registry() -> None:
     assert (dt.context, dt.use_rtg, dt.use_prev_action, dt.head, dt.d_model) == (
         8,
         True,
-        True,
+        False,  # the previous action is off by default (it broke Can)
         "deterministic",
         512,
     )
@@ -169,6 +171,7 @@ def test_baseline_registry() -> None:
     with pytest.raises(ValueError, match="model must be one of dt, bc, bc-action"):
         build_model_config("iql", S, A, ModelOptions())
     assert not build_model_config("dt", S, A, ModelOptions(prev_action=False)).use_prev_action
+    assert build_model_config("dt", S, A, ModelOptions(prev_action=True)).use_prev_action  # the seed's layout
     with pytest.raises(ValueError, match="--prev-action does not apply to bc, .* use --model bc-action"):
         build_model_config("bc", S, A, ModelOptions(prev_action=True))
     with pytest.raises(ValueError, match="--no-prev-action does not apply to bc-action, .* use --model bc"):
