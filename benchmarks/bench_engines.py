@@ -2,9 +2,10 @@
 that docs/scale.md extrapolates from.
 
 - engines: the same generated Lift store (PH, MH, MG files) relabelled end to end by `dtdata relabel` with the
-  local pool and with Ray, both 2 workers, alternating, best of `repeats`. Ray is started before the clock
-  (a cluster is up before a job is submitted); its start-up is reported apart. The per-episode overhead is
-  (t_ray - t_local) / episodes.
+  local pool and with Ray, both 2 workers, alternating for `repeats` rounds (benchmarks.timing.alternate);
+  each side's median and minimum. Ray is started before the clock (a cluster is up before a job is
+  submitted); its start-up is reported apart. The per-episode overhead is (t_ray - t_local) / episodes, from
+  the medians (`_best`: from the minimums).
 - dispatch: the engines alone, mapping a function that only reads its item over episode-sized inputs (a Lift
   MG episode: 150 states, actions and fidelity obs), so the per-item cost of shipping work and results is
   measured without the replay's noise: (t(n items) - t(2 items)) / (n - 2), pool start-up cancelled out.
@@ -35,7 +36,7 @@ def _store(workdir: Path, task: str, ph: int, mh: int, mg: int) -> Path:
     from dtdata.pipelines.generate import GenerateConfig
     from dtdata.pipelines.generate import run as generate
 
-    store = workdir / f"{task}-store"
+    store = workdir / f"{task}-ph{ph}-mh{mh}-mg{mg}-store"  # named by its sizes: a store of other sizes is not reused
     if not (store / "dtdata.json").exists():
         files = generate(GenerateConfig(out_dir=workdir / f"{task}-gen", task=task, seed=0, ph=ph, mh=mh, mg=mg)).files
         convert(ConvertConfig(tuple(files[s] for s in ("ph", "mh", "mg") if s in files), store))
@@ -113,33 +114,52 @@ def episode_costs(store: Path, workdir: Path) -> dict[str, Any]:
     }
 
 
-def engines_compare(store: Path, workdir: Path, repeats: int) -> dict[str, Any]:
+def engines_compare(store: Path, workdir: Path, repeats: int = 3) -> dict[str, Any]:
+    """Relabel of `store` with the local pool and with Ray, `repeats` alternating rounds; median and min of each."""
     import ray
+
+    from benchmarks.timing import alternate, ratio
+    from dtdata.io.store import Store
 
     t0 = time.perf_counter()
     ray.init(num_cpus=WORKERS, include_dashboard=False, log_to_driver=False)
     ray_start = time.perf_counter() - t0
-    times: dict[str, list[float]] = {"local": [], "ray": []}
+    last: dict[str, Any] = {}
+
+    def side(engine: str) -> Any:
+        def timed() -> float:
+            seconds, last[engine] = _relabel(store, workdir / f"engine-{engine}", engine=engine, workers=WORKERS)
+            return seconds
+
+        return timed
+
     try:
         dispatch = dispatch_overhead()
-        for _ in range(repeats):
-            for engine in ("local", "ray"):
-                seconds, summary = _relabel(store, workdir / f"engine-{engine}", engine=engine, workers=WORKERS)
-                times[engine].append(seconds)
+        t = alternate({"local": side("local"), "ray": side("ray")}, repeats)
     finally:
         ray.shutdown()
-    local, on_ray = min(times["local"]), min(times["ray"])
-    eps = summary.episodes
+    summary = last["local"]
+    assert (last["ray"].episodes, last["ray"].states) == (summary.episodes, summary.states)
+    opened = Store.open(store)
+    files = len(opened.files(opened.only_task()))
+    local, on_ray, eps = t["local"], t["ray"], summary.episodes
+    slower = ratio(on_ray, local)
     return {
-        "episodes": eps, "states": summary.states, "files": 3, "workers": WORKERS, "ray_start_s": ray_start,
-        "local_s": local, "ray_s": on_ray, "local_runs_s": times["local"], "ray_runs_s": times["ray"],
-        "ray_over_local": on_ray / local, "overhead_s_per_episode": (on_ray - local) / eps,
-        "local_s_per_episode": local / eps, "ray_s_per_episode": on_ray / eps, "dispatch": dispatch,
+        "episodes": eps, "states": summary.states, "files": files, "workers": WORKERS, "repeats": repeats,
+        "ray_start_s": ray_start,
+        "local_s": local["median"], "local_s_best": local["min"], "local_runs_s": local["runs"],
+        "ray_s": on_ray["median"], "ray_s_best": on_ray["min"], "ray_runs_s": on_ray["runs"],
+        "ray_over_local": slower["median"], "ray_over_local_of_best": slower["min"],
+        "overhead_s_per_episode": (on_ray["median"] - local["median"]) / eps,
+        "overhead_s_per_episode_best": (on_ray["min"] - local["min"]) / eps,
+        "local_s_per_episode": local["median"] / eps, "local_s_per_episode_best": local["min"] / eps,
+        "ray_s_per_episode": on_ray["median"] / eps, "ray_s_per_episode_best": on_ray["min"] / eps,
+        "dispatch": dispatch,
     }
 
 
 def bench_engines(workdir: Path, *, ph: int = 8, mh: int = 12, mg: int = 40, can: int = 6,
-                  repeats: int = 2) -> dict[str, Any]:
+                  repeats: int = 3) -> dict[str, Any]:
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     lift = _store(workdir, "lift", ph, mh, mg)
@@ -154,8 +174,9 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=Path("bench-out/engines"))
     parser.add_argument("--mg", type=int, default=40, help="Lift MG episodes (PH 8, MH 12 beside them)")
     parser.add_argument("--can", type=int, default=6, help="Can episodes (half PH, half MG) for the cost model (0: none)")
+    parser.add_argument("--repeats", type=int, default=3, help="alternating rounds of local pool and Ray")
     args = parser.parse_args()
-    result = bench_engines(args.workdir, mg=args.mg, can=args.can)
+    result = bench_engines(args.workdir, mg=args.mg, can=args.can, repeats=args.repeats)
     print(json.dumps(result, indent=1))
 
 

@@ -12,6 +12,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 GEN_SIZES = {"ph": 4, "mh": 6, "mg": 6}
 
 
+def pytest_collection_modifyitems(items) -> None:
+    """Every test that needs generated data (robosuite rollouts, directly or through another fixture) is
+    marked `sim`; `pytest -m "not sim"` runs the rest, the fast tests `make mutate` mutates against."""
+    for item in items:
+        if "generated" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.sim)
+
+
 @pytest.fixture(scope="session")
 def generated(tmp_path_factory) -> dict[str, Path]:
     """`dtdata generate` output: {"ph": path, "mh": path, "mg": path, "mg_dense": path}."""

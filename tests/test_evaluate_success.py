@@ -163,3 +163,24 @@ def test_sliding_windows_are_the_training_samplers(played, run_dir, tmp_path):
     np.testing.assert_allclose(online["states"], offline.states, atol=1e-5)
     np.testing.assert_allclose(online["rtg"], offline.rtg, rtol=1e-5, atol=1e-6)
     assert set(online) == {"states", "prev_actions", "rtg", "timesteps", "mask"}  # never the targets a_t
+
+
+def test_summary_and_eval_json_count_a_played_success_and_a_played_failure(played, run_dir, tmp_path):
+    """The scripted success and an episode of zero actions (which never lifts the cube), each played by the
+    evaluation loop, through the summary and eval.json's writer: one success of two, at the expert's step."""
+    from dtdata.io.runs import EvalRecord, write_eval
+
+    spec, _, first, _, success = played
+    short = rollout_spec(run_dir, horizon=10)
+    (failure,) = RO.rollout_seeds(short, [SEED + 1], actor=ActionReplay(np.zeros((0, 7))))
+    assert not failure.succeeded and failure.length == 10
+    config = E.EvaluateConfig(tmp_path, episodes=2, seed=SEED)
+    result = E.summarise(config, spec, [success, failure], None, 0.0)
+    assert (result.successes, result.success_rate) == (1, 0.5)
+    assert result.success_ci95 == E.wilson_interval(1, 2) == pytest.approx((0.0945312, 0.9054688), abs=1e-6)
+    info = E.read_run(run_dir)
+    write_eval(tmp_path, E._eval_json(result, config, info))
+    record = EvalRecord.read(tmp_path)
+    assert (record.episodes, record.successes, record.success_step_mean) == (2, 1, float(first))
+    assert [r["success_step"] for r in record.raw["rows"]] == [first, None]
+    assert [r["length"] for r in record.raw["rows"]] == [first, 10]

@@ -50,9 +50,8 @@ def test_rewards_match_robosuite_on_forwarded_states(relabelled):
         args["env_kwargs"]["reward_shaping"] = True
         env = E.make_env(args)
         E.restore_model(env, store.model_xml("lift", row["model_sha256"]), cache=False)
-        t = _steps(path, ["state", "action", "reward.dense", "reward.sparse", "success"], [ep])
+        t = _steps(path, ["state", "reward.dense", "reward.sparse", "success"], [ep])
         states = np.stack(t["state"].to_numpy(zero_copy_only=False))
-        actions = np.stack(t["action"].to_numpy(zero_copy_only=False))
         dense = t["reward.dense"].to_numpy()
         success = t["success"].to_numpy(zero_copy_only=False)
         n = len(states)
@@ -61,28 +60,38 @@ def test_rewards_match_robosuite_on_forwarded_states(relabelled):
             env.sim.forward()
             assert abs(env.reward(None) - dense[k - 1]) < 1e-9
             assert bool(env._check_success()) == success[k - 1]
-        # the final transition: one step of the last action from the last recorded state
-        env2 = E.make_env(args)
-        E.restore_model(env2, store.model_xml("lift", row["model_sha256"]), cache=False)
-        final = E.step_to_next_state(env2, states[-1], actions[-1], initial_state=states[0],
-                                     previous_actions=actions[:-1])
-        env2.sim.set_state_from_flattened(final)
-        env2.sim.forward()
-        assert abs(env2.reward(None) - dense[-1]) < 1e-9
-        assert bool(env2._check_success()) == success[-1]
+        # the final transition (from the unstored s_N) is checked against the cut-demo oracle, which does not
+        # step through dtdata's code: tests/test_cut_oracle.py
         assert np.array_equal(t["reward.sparse"].to_numpy(), success.astype(float))
 
 
-def test_semi_sparse_column_follows_definition(relabelled):
-    from dtdata.rewards import semi_sparse_from
+def semi_sparse_by_loop(dense: np.ndarray, success: np.ndarray, horizon: int) -> list[float]:
+    """DESIGN.md's semi-sparse reward, step by step: the dense base until the first success t*, which adds
+    max(H - (t* + 1), 0), and 0 after it; the dense base throughout when nothing succeeds."""
+    out, done = [], False
+    for t, (base, won) in enumerate(zip(dense.tolist(), success.tolist(), strict=True)):
+        if done:
+            out.append(0.0)
+        elif won:
+            out.append(base + max(horizon - (t + 1), 0))
+            done = True
+        else:
+            out.append(base)
+    return out
 
+
+def test_semi_sparse_column_follows_definition(relabelled):
     path, _ = relabelled
     t = _steps(path, ["reward.dense", "reward.semi_sparse", "success"])
     ids = t["episode"].to_numpy()
+    successes = 0
     for ep in np.unique(ids):
         m = ids == ep
-        want = semi_sparse_from(t["reward.dense"].to_numpy()[m], t["success"].to_numpy(zero_copy_only=False)[m], 500)
-        assert np.array_equal(t["reward.semi_sparse"].to_numpy()[m], want)
+        success = t["success"].to_numpy(zero_copy_only=False)[m]
+        successes += bool(success.any())
+        want = semi_sparse_by_loop(t["reward.dense"].to_numpy()[m], success, 500)
+        assert t["reward.semi_sparse"].to_numpy()[m].tolist() == want
+    assert 0 < successes < len(np.unique(ids))  # both kinds of episode are under test
 
 
 def test_fidelity_columns_and_manifest(relabelled):

@@ -35,14 +35,14 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError
 from dtdata.io.runs import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE, RunRecord, write_eval
 from dtdata.progress import Progress
+from dtdata.stats import summarise_rows, wilson_interval
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EVAL_FILE", "ROLLOUTS_DIR", "RUN_FILE", "EvaluateConfig", "EvaluateResult", "read_run", "run"]
+__all__ = ["EVAL_FILE", "ROLLOUTS_DIR", "RUN_FILE", "EvaluateConfig", "EvaluateResult", "read_run", "run",
+           "wilson_interval"]
 
 EVAL_SOURCE = S.EVAL_SOURCE
-Z95 = 1.959963984540054  # standard normal quantile of 0.975
-
 
 
 @dataclass(frozen=True)
@@ -122,17 +122,6 @@ def parse_target_return(value: str | float) -> str | float:
     if not math.isfinite(number):
         raise ConfigError(f"--target-return must be finite, got {value!r}")
     return number
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (95% for the default z)."""
-    if n <= 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def read_run(run_dir: Path) -> RunRecord:
@@ -238,15 +227,13 @@ def _play(spec: Any, config: EvaluateConfig, progress: Progress | None) -> list[
 def summarise(config: EvaluateConfig, spec: Any, rollouts: list[Any], rollouts_path: Path | None,
               seconds: float, obs_mode_from: str = "default") -> EvaluateResult:
     rows = [r.row() for r in rollouts]
-    returns = np.array([r["return"] for r in rows], dtype=np.float64)
-    wins = sum(r["success"] for r in rows)
-    n = len(rows)
+    s = summarise_rows(rows)
     return EvaluateResult(
-        run_dir=config.run_dir, eval_path=config.run_dir / EVAL_FILE, rollouts=rollouts_path, episodes=n,
-        successes=wins, success_rate=wins / n, success_ci95=wilson_interval(wins, n),
-        return_mean=float(returns.mean()), return_std=float(returns.std()),
-        length_mean=float(np.mean([r["length"] for r in rows])), target_return=spec.target_return,
-        horizon=spec.horizon, seconds=seconds, rows=rows, obs_mode=spec.obs_mode, obs_mode_from=obs_mode_from,
+        run_dir=config.run_dir, eval_path=config.run_dir / EVAL_FILE, rollouts=rollouts_path, episodes=s.episodes,
+        successes=s.successes, success_rate=s.success_rate, success_ci95=s.success_ci95,
+        return_mean=s.return_mean, return_std=s.return_std, length_mean=s.length_mean,
+        target_return=spec.target_return, horizon=spec.horizon, seconds=seconds, rows=rows,
+        obs_mode=spec.obs_mode, obs_mode_from=obs_mode_from,
     )
 
 
@@ -255,7 +242,6 @@ def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: RunReco
     d.pop("run_dir")
     d.pop("eval_path")
     d["rollouts"] = ROLLOUTS_DIR if result.rollouts is not None else None
-    successes = [r["success_step"] for r in result.rows if r["success"]]
     return {
         "run": run_info.name,
         "model": run_info.model,
@@ -263,7 +249,7 @@ def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: RunReco
         "target_return_spec": config.target_return,
         "seed": config.seed,
         "workers": config.workers,
-        "success_step_mean": float(np.mean(successes)) if successes else None,
+        "success_step_mean": summarise_rows(result.rows).success_step_mean,
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **d,
     }

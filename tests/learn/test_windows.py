@@ -184,23 +184,40 @@ def test_normalizer_round_trip_and_constant_dims() -> None:
 
 
 def test_rollout_context_builds_the_training_windows() -> None:
-    data = random_data(seed=2)
+    """Envs side by side, each replaying an episode of its own: every window equals the training sampler's,
+    while the window fills, once it is full and slides (episodes of 2K+ steps), and after an env whose episode
+    ended starts the next one (reset clears what the last episode left)."""
+    data = random_data(seed=2, n=16)
     norm = Normalizer.from_data(data.states)
     sampler = WindowSampler(data, K, RTG_SCALE, norm, seed=0)
-    episodes = np.array([5, 6, 7])  # replayed side by side, each in its own env, one of K+1 steps
-    returns = episode_returns(data.rewards, data.offsets)[episodes]
-    ctx = RolloutContext(len(episodes), K, data.actions.shape[1], norm, RTG_SCALE)
-    ctx.reset(np.arange(len(episodes)), returns)
-    for t in range(int(data.lengths[episodes].min())):
-        rows = data.offsets[episodes] + t
-        online = ctx.observe(data.states[rows])
-        offline = sampler.windows_at(episodes, np.full(len(episodes), t))
+    long = np.flatnonzero(data.lengths > 2 * K)
+    assert len(long) >= 3
+    queues = [[5, int(long[0])], [int(long[1])], [6, int(long[2])]]  # env -> the episodes it plays in turn
+    returns = episode_returns(data.rewards, data.offsets)
+    ctx = RolloutContext(len(queues), K, data.actions.shape[1], norm, RTG_SCALE)
+    playing = np.array([q.pop(0) for q in queues])  # the episode each env plays
+    step = np.zeros(len(queues), np.int64)
+    ctx.reset(np.arange(len(queues)), returns[playing])
+    slid = checked = 0
+    while (playing >= 0).any():
+        live = playing >= 0
+        rows = np.where(live, data.offsets[np.maximum(playing, 0)] + step, 0)
+        online = ctx.observe(np.where(live[:, None], data.states[rows], 0.0))
+        idx = np.flatnonzero(live)
+        offline = sampler.windows_at(playing[idx], step[idx])
         for name in ("states", "prev_actions", "timesteps", "mask"):
-            np.testing.assert_array_equal(
-                getattr(online, name), getattr(offline, name), err_msg=f"{name} t={t}"
-            )
-        np.testing.assert_allclose(online.rtg, offline.rtg, rtol=1e-5, atol=1e-5)
-        ctx.record(data.actions[rows], data.rewards[rows])
+            np.testing.assert_array_equal(getattr(online, name)[idx], getattr(offline, name), err_msg=name)
+        np.testing.assert_allclose(online.rtg[idx], offline.rtg, rtol=1e-5, atol=1e-5)
+        slid += int((step[idx] >= K).sum())  # windows that evicted a step
+        checked += len(idx)
+        ctx.record(np.where(live[:, None], data.actions[rows], 0.0), np.where(live, data.rewards[rows], 0.0))
+        step[live] += 1
+        for i in idx:
+            if step[i] == data.lengths[playing[i]]:  # this env's episode is over: the next one, or none
+                playing[i], step[i] = (queues[i].pop(0), 0) if queues[i] else (-1, 0)
+                if playing[i] >= 0:
+                    ctx.reset(np.array([i]), returns[playing[i]])
+    assert slid > 3 * K and checked == int(data.lengths[[5, 6, *long[:3]]].sum())
 
 
 def test_make_dataloader_yields_tensors() -> None:
