@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 ORACLE  := $(VENV)/.oracle
 DEMO    ?= demo-out
 
-.PHONY: install test demo lint bench clean check-lerobot reproduce
+.PHONY: install test demo lint bench clean check-lerobot reproduce mutate
 
 install: $(STAMP)
 
@@ -25,8 +25,18 @@ $(ORACLE): $(STAMP)
 	$(BIN)/python -m pip install --quiet --no-deps -c constraints.txt praxis-robomimic
 	touch $(ORACLE)
 
+# Every core (pytest-xdist; one module's tests stay on one worker, so its fixtures are built once), the 15
+# slowest tests listed at the end.
 test: install $(ORACLE)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadscope --durations=15
+
+# Mutation testing of the pure modules against the fast tests (pyproject.toml [tool.mutmut]); the score and
+# every survivor, with why it is harmless, are in TESTING.md (scripts/mutation_report.py checks the list).
+mutate: install
+	$(BIN)/python -m pip install --quiet -c constraints.txt mutmut
+	rm -rf mutants
+	$(BIN)/mutmut run --max-children 2 || true
+	$(BIN)/python scripts/mutation_report.py
 
 lint: install
 	$(BIN)/ruff check dtdata tests benchmarks

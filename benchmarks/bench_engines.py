@@ -10,8 +10,9 @@ that docs/scale.md extrapolates from.
   MG episode: 150 states, actions and fidelity obs), so the per-item cost of shipping work and results is
   measured without the replay's noise: (t(n items) - t(2 items)) / (n - 2), pool start-up cancelled out.
 - cost model: each episode's replay timed inside one in-process relabel (1 worker) and fitted as
-  seconds = fixed + per_state * length, per task (Lift, and Can when `can` > 0); the first episode, which
-  builds the env, is left out of the fit and reported apart.
+  seconds = fixed + per_state * length, per task (Lift, and Can when `can` > 0); the first episode is left
+  out of the fit and reported apart. The env is built before the first episode (relabel's prewarm), timed
+  apart too (`env_build_s`) and left out of `io_and_commit_s_per_episode`.
 
 `python -m benchmarks.bench_engines [--workdir DIR]` prints the results as JSON.
 """
@@ -36,9 +37,10 @@ def _store(workdir: Path, task: str, ph: int, mh: int, mg: int) -> Path:
     from dtdata.pipelines.generate import GenerateConfig
     from dtdata.pipelines.generate import run as generate
 
-    store = workdir / f"{task}-ph{ph}-mh{mh}-mg{mg}-store"  # named by its sizes: a store of other sizes is not reused
+    name = f"{task}-ph{ph}-mh{mh}-mg{mg}"  # named by its sizes: a store of other sizes is not reused
+    store = workdir / f"{name}-store"
     if not (store / "dtdata.json").exists():
-        files = generate(GenerateConfig(out_dir=workdir / f"{task}-gen", task=task, seed=0, ph=ph, mh=mh, mg=mg)).files
+        files = generate(GenerateConfig(out_dir=workdir / f"{name}-gen", task=task, seed=0, ph=ph, mh=mh, mg=mg)).files
         convert(ConvertConfig(tuple(files[s] for s in ("ph", "mh", "mg") if s in files), store))
     return store
 
@@ -90,27 +92,34 @@ def episode_costs(store: Path, workdir: Path) -> dict[str, Any]:
     import dtdata.sim.replay as replay
 
     real, timed = replay.replay_in_worker, []
+    real_prewarm, builds = replay.prewarm, []
 
     def timing(*args: Any) -> Any:
         t0 = time.perf_counter()
         out = real(*args)
-        timed.append((len(args[-1].states), time.perf_counter() - t0))
+        timed.append((len(args[-1][1].states), time.perf_counter() - t0))  # args[-1]: (env_args, episode)
         return out
 
-    replay.replay_in_worker = timing
-    replay._WORKER.clear()  # the first episode builds the env, as in a fresh worker
+    def prewarm(*args: Any) -> None:  # relabel builds each env before its map (local engine): timed apart
+        before, t0 = len(replay._WORKER), time.perf_counter()
+        real_prewarm(*args)
+        if len(replay._WORKER) > before:
+            builds.append(time.perf_counter() - t0)
+
+    replay.replay_in_worker, replay.prewarm = timing, prewarm
+    replay._WORKER.clear()  # the env is built in this run, as in a fresh process
     try:
         total, summary = _relabel(store, workdir / "costs", workers=1)
     finally:
-        replay.replay_in_worker = real
+        replay.replay_in_worker, replay.prewarm = real, real_prewarm
     lengths, seconds = np.array(timed[1:], dtype=np.float64).T
     per_state, fixed = np.polyfit(lengths, seconds, 1)
     return {
         "episodes": summary.episodes, "states": summary.states, "relabel_s": total,
         "s_per_episode": total / summary.episodes, "replay_s_per_episode": float(seconds.mean()),
         "fit_fixed_s": float(fixed), "fit_per_state_s": float(per_state), "first_episode_s": timed[0][1],
-        "mean_length": float(lengths.mean()),
-        "io_and_commit_s_per_episode": (total - sum(s for _, s in timed)) / summary.episodes,
+        "env_build_s": sum(builds), "mean_length": float(lengths.mean()),
+        "io_and_commit_s_per_episode": (total - sum(builds) - sum(s for _, s in timed)) / summary.episodes,
     }
 
 

@@ -7,7 +7,9 @@ over the episodes' steps (each episode starts at a different offset) and made di
 sizes are those of real frames; `synthetic` frames are tests.image_store's flat two-colour frames (much smaller as JPEG). dtdata is
 timed end to end through `dtdata inspect --save` (store reads, signals, frames read a batch at a time and
 encoded, .rrd written). The reference logs the same frames as raw RGB (rr.Image, the `--render` path), timed
-on a few episodes and scaled.
+on a few episodes and scaled. The store is built once, before the clock; dtdata's inspect, the same inspect
+without cameras and the reference then alternate for `repeats` rounds (benchmarks.timing.alternate), each
+round writing its own .rrd over the last, and each time is the median of its rounds (`_best`: the minimum).
 """
 
 from __future__ import annotations
@@ -111,26 +113,54 @@ def time_reference(store_path: Path, out: Path, episodes: int) -> dict[str, Any]
 
 
 def bench_inspect_images(workdir: Path, episodes: int = 100, length: int = 200, frames: str = "rendered",
-                         reference_episodes: int = 5) -> dict[str, Any]:
+                         reference_episodes: int = 5, repeats: int = 3) -> dict[str, Any]:
+    from benchmarks.timing import alternate, ratio, summary
     from dtdata.pipelines.inspect import InspectConfig, run
 
-    store_path = build_image_store(workdir, episodes, length, frames)
-    out = workdir / "images.rrd"
-    t0 = time.perf_counter()
-    result = run(InspectConfig(store_path, max_episodes=episodes, save=out))
-    seconds = time.perf_counter() - t0
-    bare = run(InspectConfig(store_path, max_episodes=episodes, cameras=(), save=workdir / "no_cameras.rrd"))
-    ref = time_reference(store_path, workdir / "raw.rrd", reference_episodes)
+    store_path = build_image_store(workdir, episodes, length, frames)  # outside the timed rounds
+    out, no_cameras, raw = workdir / "images.rrd", workdir / "no_cameras.rrd", workdir / "raw.rrd"
+    last: dict[str, Any] = {}
+    camera_s: list[float] = []
+
+    def inspect() -> float:
+        out.unlink(missing_ok=True)
+        t0 = time.perf_counter()
+        last["inspect"] = run(InspectConfig(store_path, max_episodes=episodes, save=out))
+        seconds = time.perf_counter() - t0
+        camera_s.append(last["inspect"].camera_seconds)
+        return seconds
+
+    def bare() -> float:  # the pipeline's own timer, as before the rounds
+        no_cameras.unlink(missing_ok=True)
+        last["bare"] = run(InspectConfig(store_path, max_episodes=episodes, cameras=(), save=no_cameras))
+        return last["bare"].seconds
+
+    def reference() -> float:
+        raw.unlink(missing_ok=True)
+        last["reference"] = time_reference(store_path, raw, reference_episodes)
+        return last["reference"]["seconds"]
+
+    t = alternate({"inspect": inspect, "no_cameras": bare, "reference": reference}, repeats)
+    result, ref = last["inspect"], last["reference"]
     scale = result.camera_frames / max(ref["frames"], 1)
+    ref_scaled = {k: t["reference"][k] * scale for k in ("min", "median")}
+    slower = ratio(ref_scaled, t["inspect"])
+    cameras = summary(camera_s)
     rrd = out.stat().st_size
     return {
         "frames_kind": frames, "episodes": len(result.episodes), "length": length, "cameras": len(result.cameras),
+        "repeats": repeats,
         "frames": result.camera_frames, "rrd_mb": rrd / 1e6, "rrd_bytes_per_frame": rrd / result.camera_frames,
         "jpeg_bytes_per_frame": result.camera_bytes / result.camera_frames, "raw_bytes_per_frame": SIZE * SIZE * 3,
-        "rrd_mb_without_cameras": (workdir / "no_cameras.rrd").stat().st_size / 1e6,
-        "inspect_s": seconds, "camera_s": result.camera_seconds, "inspect_s_without_cameras": bare.seconds,
-        "raw_rgb_rrd_mb_scaled": ref["rrd_bytes"] * scale / 1e6, "raw_rgb_s_scaled": ref["seconds"] * scale,
-        "raw_reference_episodes": ref["episodes"],
+        "rrd_mb_without_cameras": no_cameras.stat().st_size / 1e6,
+        "inspect_s": t["inspect"]["median"], "inspect_s_best": t["inspect"]["min"], "inspect_runs_s": t["inspect"]["runs"],
+        "camera_s": cameras["median"], "camera_s_best": cameras["min"],
+        "inspect_s_without_cameras": t["no_cameras"]["median"], "inspect_s_without_cameras_best": t["no_cameras"]["min"],
+        "raw_rgb_rrd_mb_scaled": ref["rrd_bytes"] * scale / 1e6,
+        "raw_rgb_s_scaled": ref_scaled["median"], "raw_rgb_s_scaled_best": ref_scaled["min"],
+        "raw_rgb_runs_s_scaled": [round(r * scale, 6) for r in t["reference"]["runs"]],
+        "raw_rgb_time_vs_inspect": slower["median"], "raw_rgb_time_vs_inspect_of_best": slower["min"],
+        "raw_reference_episodes": ref["episodes"], "raw_reference_frames": ref["frames"],
     }
 
 
@@ -142,5 +172,7 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--length", type=int, default=200)
     parser.add_argument("--frames", choices=("rendered", "synthetic"), default="rendered")
+    parser.add_argument("--repeats", type=int, default=3, help="alternating rounds of inspect and the reference")
     args = parser.parse_args()
-    print(json.dumps(bench_inspect_images(args.workdir, args.episodes, args.length, args.frames), indent=1))
+    print(json.dumps(bench_inspect_images(args.workdir, args.episodes, args.length, args.frames,
+                                          repeats=args.repeats), indent=1))

@@ -179,7 +179,8 @@ def _targets(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-SECTIONS = ("relabel", "relabel_small", "relabel_large", "convert", "images", "obs", "sampler", "train", "inspect")
+SECTIONS = ("relabel", "relabel_small", "relabel_large", "convert", "images", "obs", "sampler", "train", "inspect",
+            "inspect_images", "engines")
 
 
 def main() -> None:
@@ -296,8 +297,82 @@ def _sections(args: argparse.Namespace) -> dict[str, Any]:
         size = dict(episodes=6, length=30) if tiny else {}
         return bench_inspect(work / "inspect", repeats=n, **size)
 
+    def engines() -> dict[str, Any] | None:
+        try:
+            import ray  # noqa: F401  (an optional dependency: without it, the section is skipped)
+        except ImportError:
+            return None
+        from benchmarks.bench_engines import bench_engines
+
+        size = dict(ph=1, mh=0, mg=2, can=0) if tiny else {}  # generate's MH is a multiple of 6 operators
+        return bench_engines(work / "engines", repeats=n, **size)
+
+    def inspect_images() -> dict[str, Any] | None:
+        try:
+            import rerun  # noqa: F401
+        except ImportError:
+            return None
+        from benchmarks.bench_inspect_images import bench_inspect_images
+
+        size = dict(episodes=4, length=20, frames="synthetic", reference_episodes=2) if tiny else {}
+        return bench_inspect_images(work / "inspect_images", repeats=n, **size)
+
     return {"relabel": relabel, "relabel_small": relabel_small, "relabel_large": relabel_large, "convert": convert,
-            "images": images, "obs": obs, "sampler": sampler, "train": train, "inspect": inspect}
+            "images": images, "obs": obs, "sampler": sampler, "train": train, "inspect": inspect,
+            "inspect_images": inspect_images, "engines": engines}
+
+
+def _engines_section(r: dict[str, Any]) -> str:
+    e, d = r["engines"], r["engines"]["dispatch"]
+    lines = [
+        "## Relabel engines (local pool and Ray)",
+        "",
+        f"The same generated Lift store ({e['episodes']} episodes, {e['states']} states, {e['files']} files) "
+        f"relabelled by the relabel pipeline in this process, with the local process pool and with Ray, "
+        f"{e['workers']} workers each, each run on a fresh copy of the store (the copy is not timed). Ray is "
+        f"started before the clock, as a cluster is up before a job is submitted; its start-up "
+        f"(`ray_start_s`) is reported apart. The two alternate for {e['repeats']} rounds; medians (`_best`: "
+        "minimums), the ratio ray/local of the medians (`_of_best`: of the minimums). The per-episode overhead "
+        "is (t_ray - t_local) / episodes, of the medians (`_best`: of the minimums).",
+        "",
+        _table(e),
+        "",
+        f"The engines alone (`dispatch`, once, not alternated): a function that only reads its item mapped over "
+        f"{d['items']} episode-sized inputs (a Lift MG episode: 150 states, actions and fidelity obs), so the "
+        "per-item cost of shipping work and results is measured without the replay: (t(n items) - t(2 items)) "
+        "/ (n - 2), the pool start-up cancelled out.",
+        "",
+        _table(d),
+        "",
+        "The per-episode cost model docs/scale.md extrapolates from (once per task): each episode's replay timed "
+        "inside one in-process relabel (1 worker) and fitted as seconds = fixed + per_state * length; the first "
+        "episode is left out of the fit and reported apart (`first_episode_s`), and so is the env build before it "
+        "(`env_build_s`); `io_and_commit_s_per_episode` is the rest of the run: store reads, rewards, writes, "
+        "commit.",
+    ]
+    for task in ("lift", "can"):
+        if task in r:
+            lines += ["", f"{task.capitalize()}:", "", _table(r[task])]
+    return "\n".join(lines)
+
+
+def _inspect_images_section(r: dict[str, Any]) -> str:
+    kind = ("real robosuite renders of one generated Lift PH demo, cycled and made distinct"
+            if r["frames_kind"] == "rendered" else "synthetic flat two-colour frames, much smaller as JPEG")
+    return "\n".join([
+        "## Inspect with recorded cameras (image store to .rrd)",
+        "",
+        f"`dtdata inspect --save` (the pipeline, in this process) of a hand-built Lift store of {r['episodes']} "
+        f"episodes × {r['length']} steps with {r['cameras']} recorded 84x84 cameras ({r['frames']} frames: {kind}), "
+        "timed end to end: store reads, signals, frames read a batch at a time and JPEG-encoded, the .rrd written. "
+        "`inspect_s_without_cameras` is the same inspect with `--cameras none` (the pipeline's own timer). The "
+        f"reference logs the same frames raw (rr.Image, as `--render` does) for {r['raw_reference_episodes']} "
+        "episodes, scaled to all the frames (`_scaled`). The store is built before the clock; the three "
+        f"alternate for {r['repeats']} rounds, each writing its own .rrd over the last; medians (`_best`: "
+        "minimums), the ratio of the medians (`_of_best`: of the minimums) (benchmarks/bench_inspect_images.py).",
+        "",
+        _table(r),
+    ])
 
 
 def _provenance(results: dict[str, Any]) -> list[str]:
@@ -384,6 +459,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         from benchmarks.bench_inspect import inspect_section
 
         sections += ["", inspect_section(results["inspect"])]
+    if "inspect_images" in results:
+        sections += ["", _inspect_images_section(results["inspect_images"])]
+    if "engines" in results:
+        sections += ["", _engines_section(results["engines"])]
     out.write_text("\n".join(sections) + "\n")
 
 

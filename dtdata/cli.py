@@ -489,12 +489,17 @@ def train(
     task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
     store: Annotated[Path | None, typer.Option(help="Store for HDF5 inputs (default RUN_DIR/store); reused if there.")] = None,
     obs_keys: Annotated[str | None, typer.Option(help="Comma-separated obs keys forming the state (default robomimic low-dim).")] = None,
-    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 3000,
+    steps: Annotated[int | None, typer.Option(help="Gradient steps (default 3000, unless --epochs).")] = None,
+    epochs: Annotated[float | None, typer.Option(
+        help="Training length in passes over the training data: ceil(E x its steps / batch size) gradient steps.")] = None,
+    min_steps: Annotated[int, typer.Option(help="With --epochs: at least this many gradient steps.")] = 1,
+    max_steps: Annotated[int | None, typer.Option(help="With --epochs: at most this many gradient steps.")] = None,
     batch_size: Annotated[int, typer.Option(help="Windows per batch.")] = 64,
     lr: Annotated[float, typer.Option(help="AdamW learning rate (after a 100-step linear warm-up).")] = 5e-4,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:1, ...")] = "auto",
     eval_episodes: Annotated[int, typer.Option(help="Evaluation episodes after training (0: none).")] = 50,
+    eval_seed: Annotated[int, typer.Option(help="First env seed of the evaluation (episode i: seed + i).")] = 0,
     horizon: Annotated[int | None, typer.Option("--eval-horizon", "--horizon", help=(
         "Steps per evaluation episode (default: the sources', PH 400, MH 500, MG 400; --horizon is the older "
         "spelling)."))] = None,
@@ -514,8 +519,8 @@ def train(
             inputs=tuple(inputs), out=out_dir, model=model, context=context, head=head, tokens=tokens, size=size,
             prev_action=prev_action, reward=reward, select=select, top=None if top is None else parse_top(top),
             top_by=by, score=score, sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
-            steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, eval_episodes=eval_episodes,
-            eval_horizon=horizon, workers=workers,
+            steps=steps, epochs=epochs, min_steps=min_steps, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
+            eval_episodes=eval_episodes, eval_seed=eval_seed, eval_horizon=horizon, workers=workers,
         )
         with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
@@ -574,7 +579,9 @@ def compare(
     runs: Annotated[list[Path], typer.Argument(help="Run folders made by `dtdata train`.")],
     as_json: JsonOpt = False,
 ) -> None:
-    """The results of several runs side by side: data, model, success rate with interval, return."""
+    """The results of several runs side by side: data, model, success rate with interval, return. Runs that
+    differ only in their training seed are grouped: each seed's success, the mean and a 95% interval over seeds
+    and episodes (hierarchical bootstrap); two groups are tested against each other (Welch's t-test)."""
     from dtdata.pipelines import compare as pipeline
 
     result = _call(lambda: pipeline.run(pipeline.CompareConfig(tuple(runs))))
@@ -582,6 +589,16 @@ def compare(
         _print_json(result.to_dict())
         return
     out.print(_results_table("runs", result.rows))
+    if any(len(g.runs) > 1 for g in result.groups) or result.verdict is not None:
+        rows = [[g.name, len(g.runs), " ".join(_pct(r) for r in g.summary.success_rates), _pct(g.summary.success_mean),
+                 f"{100 * g.summary.success_ci95[0]:.0f}–{100 * g.summary.success_ci95[1]:.0f}%",
+                 f"{g.summary.return_mean:.0f}"] for g in result.groups]
+        out.print(_table("learners (runs that differ only in their seed)",
+                         ["group", "seeds", "success per seed", "mean", "95% CI (seeds and episodes)", "return"], rows))
+    if result.verdict is not None:
+        a, b = result.groups[0].name, result.groups[1].name
+        p = "" if result.verdict.p is None else f", p = {result.verdict.p:.3g}"
+        out.print(f"{a} against {b}: {result.verdict.verdict} ({result.verdict.test}{p})")
 
 
 # --- inspect ------------------------------------------------------------------------------------------------

@@ -1,10 +1,19 @@
 """The seed project's result table on generated Lift-All and Can-All (PH + MH + MG), written to RESULTS.md.
 
-Every stage is a plain dtdata command a user could type (generate, convert, relabel, quality, train, evaluate,
-compare), run one after another on both cores; one store per task is shared by all its rows. A run whose folder
-holds the outcome of the same command is kept and not run again, so an interrupted reproduction resumes.
+Data at robomimic's tier proportions: Lift 20 / 30 / 150 PH / MH / MG demos (robomimic's 200 / 300 / 1500 at a
+tenth), Can 20 / 30 / 390 (its 200 / 300 / 3900). Every row is trained with 3 seeds (`--seed 0, 1, 2`) and each
+run is evaluated on the same 50 episodes, env seeds 100000-100049: a range used for nothing but this table (the
+sizes, budgets and learning rate were chosen on seeds 0-49 and 1000-1049 in earlier tables). Training length
+follows the data: BUDGET epochs of the row's training steps, within MIN_STEPS and MAX_STEPS.
 
-    python scripts/reproduce.py                  # the whole table (make reproduce)
+Every stage is a plain dtdata command a user could type (generate, convert, relabel, quality, train, evaluate),
+run one after another on both cores; one store per task is shared by all its rows. A run whose folder holds the
+outcome of the same command is kept and not run again, so an interrupted reproduction resumes; each command's
+wall time is kept beside its run (`reproduce.json`), so the time of a table finished over several sittings is
+the sum of its commands'.
+
+    python scripts/reproduce.py                        # the whole table (make reproduce)
+    python scripts/reproduce.py --quick                # 1 seed, 20 episodes, a quarter of the budget (QUICK=1)
     python scripts/reproduce.py --tiny --tasks lift --rows bc,dt3   # a few-minute check that it all runs
 """
 
@@ -37,8 +46,9 @@ def _dt(context: int, *extra: str) -> tuple[str, ...]:
     return ("--model", "dt", "--context", str(context), *extra)
 
 
-# The seed's figures (Lift-All and Can-All, success % and mean semi-sparse return); Can's DT rows are its Small
-# transformer's (the size trained here), its Large DT-3 reached 81% / 362.
+# The seed's figures (Lift-All and Can-All, success % and mean semi-sparse return); its DT took the previous
+# action ([s_t, a_{t-1}, R̂_t]); Can's DT rows are its Small transformer's (the size trained here), its Large DT-3
+# reached 81% / 362.
 ROWS: tuple[Row, ...] = (
     Row("bc", "Naive BC (state only)", ("--model", "bc"), {"lift": (35, 189), "can": (14, 72)}),
     Row("bc-action", "BC + previous action", ("--model", "bc-action"), {"lift": (20, 113), "can": (15, 74)}),
@@ -51,18 +61,24 @@ ROWS: tuple[Row, ...] = (
     Row("dt20", "DT-20 (GMM)", _dt(20), {"lift": (94, 421), "can": (61, 278)}),
     Row("dt20-gaussian", "DT-20 Gaussian", _dt(20, "--head", "gaussian"), {"lift": (81, 386)}),
     Row("dt20-det", "DT-20 deterministic", _dt(20, "--head", "deterministic")),
+    Row("dt3-prev", "DT-3 with the previous action (the seed's layout)", _dt(3, "--prev-action"),
+        {"lift": (92, 428), "can": (65, 292)}),
     Row("dt1-ph", "DT-1 on PH only", _dt(1, "--sources", "ph"), {"lift": (100, 463)}),
 )
-#: %BC-25% ranked by each reward's return (the semi-sparse one is row pbc25)
+#: %BC-25% ranked by each reward's return (the semi-sparse one is row pbc25); only with --rankings
 RANKINGS: tuple[Row, ...] = (
     Row("pbc25-dense", "%BC 25% by dense return", ("--model", "bc", "--top", "25%", "--by", "steps", "--reward", "dense")),
     Row("pbc25-sparse", "%BC 25% by sparse return", ("--model", "bc", "--top", "25%", "--by", "steps", "--reward", "sparse")),
 )
 TARGETS = ("p10", "p50", "p95", "max")
+SEEDS = (0, 1, 2)
+EVAL_SEED = 100_000  # the table's evaluation episodes: env seeds EVAL_SEED .. EVAL_SEED + episodes - 1
 #: return conditioning is checked on other seeds than the ones the best DT was picked on
-CONDITIONING_SEED = 1000
+CONDITIONING_SEED = 200_000
+#: the training length rule: BUDGET epochs of the row's training steps, within [MIN_STEPS, MAX_STEPS]
+BUDGET, MIN_STEPS, MAX_STEPS = 10.0, 1500, 4000
 
-FULL = {"lift": {"ph": 20, "mh": 30, "mg": 40}, "can": {"ph": 20, "mh": 30, "mg": 40}}
+FULL = {"lift": {"ph": 20, "mh": 30, "mg": 150}, "can": {"ph": 20, "mh": 30, "mg": 390}}
 TINY = {"lift": {"ph": 2, "mh": 6, "mg": 3}, "can": {"ph": 2, "mh": 6, "mg": 3}}
 
 
@@ -73,7 +89,7 @@ class Runner:
         self.dtdata, self.log = dtdata, log
         self.timings: list[tuple[str, float]] = []
 
-    def __call__(self, *args: str, what: str) -> str:
+    def __call__(self, *args: str, what: str) -> float:
         cmd = [*self.dtdata, *args]
         print(f"== {what}: dtdata {' '.join(args)}", flush=True)
         t0 = time.perf_counter()
@@ -84,81 +100,119 @@ class Runner:
         if done.returncode != 0:
             sys.exit(f"error: `dtdata {' '.join(args)}` failed (exit {done.returncode}): "
                      f"{(done.stderr.strip().splitlines() or ['no output'])[-1]}  (log: {self.log})")
-        self.timings.append((what, seconds))
         print(f"   {seconds:.1f} s", flush=True)
-        return done.stdout
+        return seconds
 
 
-def _fresh(run_dir: Path, command: list[str]) -> bool:
-    """True unless `run_dir` already holds the evaluated outcome of exactly this command."""
-    stamp = run_dir / "reproduce.json"
-    if (run_dir / "eval.json").is_file() and stamp.is_file():
-        if json.loads(stamp.read_text()).get("command") == command:
-            return False
-    shutil.rmtree(run_dir, ignore_errors=True)
-    return True
+def _done(folder: Path, command: list[str], product: str) -> float | None:
+    """The seconds the finished command took, if `folder` holds its `product`; else None (and a clean folder)."""
+    stamp = folder / "reproduce.json"
+    if (folder / product).exists() and stamp.is_file():
+        saved = json.loads(stamp.read_text())
+        if saved.get("command") == command:
+            return float(saved.get("seconds", 0.0))
+    shutil.rmtree(folder, ignore_errors=True)
+    return None
+
+
+def _stamp(folder: Path, command: list[str], seconds: float) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "reproduce.json").write_text(json.dumps({"command": command, "seconds": seconds}))
+
+
+def step(run: Runner, folder: Path, command: list[str], product: str, what: str) -> float:
+    """Run `command` unless `folder` already holds its finished product; its seconds either way."""
+    seconds = _done(folder, command, product)
+    if seconds is None:
+        seconds = run(*command, what=what)
+        _stamp(folder, command, seconds)
+    run.timings.append((what, seconds))
+    return seconds
 
 
 def prepare_store(run: Runner, task: str, sizes: dict[str, int], work: Path, workers: int) -> Path:
-    data, store = work / "data", work / "store"
-    files = [data / f"{task}_{s}.hdf5" for s in ("ph", "mh", "mg")]
+    data, store, prep = work / "data", work / "store", work / "prepared"
     gen = ["generate", str(data), "--task", task, "--seed", "0", "--workers", str(workers),
            *(x for s in ("ph", "mh", "mg") for x in (f"--{s}", str(sizes[s])))]
-    stamp = work / "data.json"
-    if not (stamp.is_file() and json.loads(stamp.read_text()) == gen and all(f.is_file() for f in files)):
-        shutil.rmtree(data, ignore_errors=True)
+    if _done(data, gen, f"{task}_mg.hdf5") is None:  # new data: the store built from the old is stale
         shutil.rmtree(store, ignore_errors=True)
-        run(*gen, what=f"{task}: generate")
-        stamp.write_text(json.dumps(gen))
-    run("convert", *map(str, files), "--out", str(store), what=f"{task}: convert")
-    run("relabel", str(store), "--workers", str(workers), what=f"{task}: relabel")
-    run("quality", str(store), what=f"{task}: quality")
+        shutil.rmtree(prep, ignore_errors=True)
+    step(run, data, gen, f"{task}_mg.hdf5", f"{task}: generate")
+    files = [str(data / f"{task}_{s}.hdf5") for s in ("ph", "mh", "mg")]
+    for verb, command in (("convert", ["convert", *files, "--out", str(store)]),
+                          ("relabel", ["relabel", str(store), "--workers", str(workers)]),
+                          ("quality", ["quality", str(store)])):
+        step(run, prep / verb, command, "reproduce.json", f"{task}: {verb}")
     return store
 
 
-def train_row(run: Runner, task: str, row: Row, store: Path, runs: Path, common: list[str]) -> dict[str, Any]:
-    run_dir = runs / row.key
-    command = ["train", str(store), "--out", str(run_dir), *row.args, *common]
-    if _fresh(run_dir, command):
-        run(*command, what=f"{task}: {row.label}")
-        (run_dir / "reproduce.json").write_text(json.dumps({"command": command}))
-    result = json.loads(run("compare", str(run_dir), "--json", what=f"{task}: read {row.key}"))["runs"][0]
-    return {"key": row.key, "label": row.label, "seed": row.seed.get(task), **result}
+def train_row(run: Runner, task: str, row: Row, store: Path, runs: Path, common: list[str],
+              seeds: tuple[int, ...]) -> dict[str, Any]:
+    """The row trained and evaluated once per seed; its per-seed runs and their group summary."""
+    from dtdata.pipelines import compare
+
+    folders = []
+    for seed in seeds:
+        run_dir = runs / row.key / f"seed{seed}"
+        command = ["train", str(store), "--out", str(run_dir), *row.args, "--seed", str(seed), *common]
+        step(run, run_dir, command, "eval.json", f"{task}: {row.label} (seed {seed})")
+        folders.append(run_dir)
+    result = compare.run(compare.CompareConfig(tuple(folders)))
+    (group,) = result.groups
+    first = result.rows[0]
+    return {"key": row.key, "label": row.label, "seed": row.seed.get(task), "data": first.data,
+            "episodes": first.episodes, "steps": first.steps, "train_steps": [r.train_steps for r in result.rows],
+            "model": first.model, "context": first.context, "paths": [str(p) for p in folders],
+            "seeds": list(group.summary.seeds), "success_rates": list(group.summary.success_rates),
+            "success_mean": group.summary.success_mean, "success_ci95": list(group.summary.success_ci95),
+            "return_mean": group.summary.return_mean, "eval_episodes": group.summary.episodes}
 
 
 def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episodes: int, workers: int,
                  targets: list[str]) -> list[dict[str, Any]]:
-    """The best DT's success and achieved return at several target returns, on seeds it was not picked on."""
+    """The best DT's success and achieved return at several target returns (its first seed's run), on
+    episodes it was not picked on."""
     out = []
-    source = Path(best["path"])
+    source = Path(best["paths"][0])
     for target in targets:
         copy = runs / f"{best['key']}@{target}"
         command = ["evaluate", str(copy), "--target-return", target, "--episodes", str(episodes),
                    "--seed", str(CONDITIONING_SEED), "--workers", str(workers), "--no-record"]
-        if _fresh(copy, command):
+        if _done(copy, command, "eval.json") is None:
             shutil.copytree(source, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json", "reproduce.json"))
-            run(*command, what=f"{task}: {best['key']} at target {target}")
-            (copy / "reproduce.json").write_text(json.dumps({"command": command}))
+            seconds = run(*command, what=f"{task}: {best['key']} at target {target}")
+            _stamp(copy, command, seconds)
+        else:
+            seconds = _done(copy, command, "eval.json") or 0.0
+        run.timings.append((f"{task}: {best['key']} at target {target}", seconds))
         ev = json.loads((copy / "eval.json").read_text())
         out.append({"target": target, "target_return": ev["target_return"], "success_rate": ev["success_rate"],
                     "success_ci95": ev["success_ci95"], "return_mean": ev["return_mean"], "episodes": ev["episodes"]})
     return out
 
 
+def budget_args(args: argparse.Namespace) -> list[str]:
+    if args.steps is not None:
+        return ["--steps", str(args.steps)]
+    return ["--epochs", f"{args.epochs:g}", "--min-steps", str(args.min_steps), "--max-steps", str(args.max_steps)]
+
+
 def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict[str, int]) -> dict[str, Any]:
     work = args.out / task
-    t0 = time.perf_counter()
+    start = len(run.timings)
     store = prepare_store(run, task, sizes, work, args.workers)
-    common = ["--steps", str(args.steps), "--eval-episodes", str(args.episodes), "--workers", str(args.workers)]
-    wanted = [r for r in ROWS + RANKINGS if not args.rows or r.key in args.rows]
-    rows = [train_row(run, task, r, store, work / "runs", common) for r in wanted]
+    common = [*budget_args(args), "--eval-episodes", str(args.episodes), "--eval-seed", str(args.eval_seed),
+              "--workers", str(args.workers)]
+    wanted = [r for r in ROWS + (RANKINGS if args.rankings else ()) if not args.rows or r.key in args.rows]
+    rows = [train_row(run, task, r, store, work / "runs", common, args.seeds) for r in wanted]
     table = [r for r in rows if r["key"] in {x.key for x in ROWS}]
     ranking = [r for r in rows if r["key"] in {"pbc25", *(x.key for x in RANKINGS)}]
     dts = [r for r in table if r["model"] == "dt" and r["data"] != "ph"]
-    best = max(dts, key=lambda r: (r["success_rate"], r["return_mean"]), default=None)
+    best = max(dts, key=lambda r: (r["success_mean"], r["return_mean"]), default=None)
     cond = conditioning(run, task, best, work / "runs", args.episodes, args.workers, args.targets) if best else []
+    seconds = sum(s for _, s in run.timings[start:])
     return {"task": task, "sizes": sizes, "rows": table, "ranking": ranking, "best_dt": best and best["key"],
-            "conditioning": cond, "seconds": time.perf_counter() - t0}
+            "conditioning": cond, "seconds": seconds}
 
 
 def _commit() -> str:
@@ -172,24 +226,39 @@ def _commit() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("reproduce-out"), help="work folder (data, stores, runs)")
-    parser.add_argument("--results", type=Path, default=Path("RESULTS.md"))
+    parser.add_argument("--out", type=Path, default=Path(os.environ.get("REPRODUCE_OUT", "reproduce-out")),
+                        help="work folder (data, stores, runs); default $REPRODUCE_OUT or reproduce-out")
+    parser.add_argument("--results", type=Path, default=None,
+                        help="the report (default RESULTS.md; with --quick or --tiny OUT/RESULTS.md)")
     parser.add_argument("--tasks", default="lift,can")
     parser.add_argument("--rows", default="", help="only these row keys, comma-separated (default: all)")
+    parser.add_argument("--rankings", action="store_true", help="also %%BC-25%% ranked by dense and sparse return")
+    parser.add_argument("--seeds", default=",".join(map(str, SEEDS)), help="training seeds of every row")
     parser.add_argument("--targets", default=",".join(TARGETS), help="target returns of the conditioning check")
-    parser.add_argument("--steps", type=int, default=3000, help="gradient steps per run")
-    parser.add_argument("--episodes", type=int, default=50, help="seeded evaluation episodes per row")
+    parser.add_argument("--epochs", type=float, default=BUDGET, help="training length: epochs of the row's data")
+    parser.add_argument("--min-steps", type=int, default=MIN_STEPS)
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    parser.add_argument("--steps", type=int, default=None, help="a fixed number of gradient steps instead")
+    parser.add_argument("--episodes", type=int, default=50, help="seeded evaluation episodes per run")
+    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--quick", action="store_true",
+                        help="1 seed, 20 episodes, a quarter of the training budget: a first look in under an hour")
     parser.add_argument("--tiny", action="store_true", help="tiny data, 20 steps, 2 episodes: checks that it runs")
     parser.add_argument("--dtdata", default=os.environ.get("DT", ""), help="dtdata command (default: this Python's)")
     args = parser.parse_args()
     args.rows = {r for r in args.rows.split(",") if r}
     args.targets = [t for t in args.targets.split(",") if t]
+    args.seeds = tuple(int(s) for s in args.seeds.split(",") if s)
     unknown = args.rows - {r.key for r in ROWS + RANKINGS}
     if unknown:
         parser.error(f"unknown rows {sorted(unknown)}; rows are {[r.key for r in ROWS + RANKINGS]}")
+    if args.quick:
+        args.seeds, args.episodes = args.seeds[:1], min(args.episodes, 20)
+        args.epochs, args.min_steps, args.max_steps = args.epochs / 4, args.min_steps // 4, args.max_steps // 4
     if args.tiny:
-        args.steps, args.episodes = min(args.steps, 20), min(args.episodes, 2)
+        args.steps, args.episodes, args.seeds = min(args.steps or 20, 20), min(args.episodes, 2), args.seeds[:2]
+    args.results = args.results or (args.out / "RESULTS.md" if args.quick or args.tiny else Path("RESULTS.md"))
     sizes = TINY if args.tiny else FULL
     tasks = [t for t in args.tasks.split(",") if t]
     if bad := [t for t in tasks if t not in sizes]:
@@ -199,12 +268,13 @@ def main() -> None:
     run = Runner(dtdata, args.out / "commands.log")
     commit, t0 = _commit(), time.perf_counter()
     results = [reproduce_task(run, t, args, sizes[t]) for t in tasks]
-    meta = {"commit": commit, "seconds": time.perf_counter() - t0, "steps": args.steps, "episodes": args.episodes,
-            "workers": args.workers, "cores": os.cpu_count(), "tiny": args.tiny, "timings": run.timings,
-            "conditioning_seed": CONDITIONING_SEED}
+    meta = {"commit": commit, "sitting_seconds": time.perf_counter() - t0,
+            "seconds": sum(s for _, s in run.timings), "budget": budget_args(args), "episodes": args.episodes,
+            "eval_seed": args.eval_seed, "seeds": list(args.seeds), "workers": args.workers, "cores": os.cpu_count(),
+            "tiny": args.tiny, "quick": args.quick, "timings": run.timings, "conditioning_seed": CONDITIONING_SEED}
     (args.out / "results.json").write_text(json.dumps({"meta": meta, "tasks": results}, indent=1))
     write_results(results, meta, args.results)
-    print(f"wrote {args.results} ({meta['seconds'] / 60:.1f} min)")
+    print(f"wrote {args.results} ({meta['seconds'] / 60:.1f} min of commands)")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""RESULTS.md from the figures scripts/reproduce.py gathered (also: `python scripts/reproduce_report.py results.json`)."""
+"""RESULTS.md (and one figure per task) from the figures scripts/reproduce.py gathered
+(also: `python scripts/reproduce_report.py results.json [RESULTS.md]`)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 from typing import Any
+
+from dtdata.stats import compare_groups
 
 
 def _pct(rate: float | None) -> str:
@@ -24,74 +27,135 @@ def _seed(seed: Any) -> str:
     return "—" if not seed else f"{seed[0]}% / {seed[1]}"
 
 
+def _steps(r: dict[str, Any]) -> str:
+    steps = sorted(set(r.get("train_steps", [])))
+    return "/".join(map(str, steps)) or "—"
+
+
 def _rows_table(rows: list[dict[str, Any]]) -> list[str]:
-    out = ["| row | trained on | episodes / steps | success | Wilson 95% | mean return | seed (success / return) |",
-           "|---|---|---|---|---|---|---|"]
+    out = ["| row | trained on | episodes / steps | gradient steps | success per seed | mean | 95% CI | mean return "
+           "| seed (success / return) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        out.append(f"| {r['label']} | {r['data']} | {r['episodes']} / {r['steps']} | {_pct(r.get('success_rate'))} "
-                   f"| {_ci(r.get('success_ci95'))} | {_num(r.get('return_mean'))} | {_seed(r.get('seed'))} |")
+        per_seed = " ".join(_pct(x) for x in r["success_rates"])
+        out.append(f"| {r['label']} | {r['data']} | {r['episodes']} / {r['steps']} | {_steps(r)} | {per_seed} "
+                   f"| {_pct(r['success_mean'])} | {_ci(r['success_ci95'])} | {_num(r.get('return_mean'))} "
+                   f"| {_seed(r.get('seed'))} |")
     return out
 
 
-def _by_key(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    return {r["key"]: r for r in rows}
-
-
-def _compare(a: dict[str, Any] | None, b: dict[str, Any] | None) -> str:
-    """'above', 'below' or 'level' (Wilson intervals overlap) for a's success against b's."""
+def verdict(a: dict[str, Any] | None, b: dict[str, Any] | None) -> str:
+    """a's success against b's by Welch's t-test on the per-seed rates: above, level, below or no verdict."""
     if not a or not b:
         return "not measured"
-    (alo, ahi), (blo, bhi) = a["success_ci95"], b["success_ci95"]
-    if alo > bhi:
-        return "above"
-    if ahi < blo:
-        return "below"
-    return "level (intervals overlap)"
+    v = compare_groups(a["success_rates"], b["success_rates"])
+    return v.verdict if v.p is None else f"{v.verdict} (p = {v.p:.2g})"
+
+
+def _holds(found: str, expected: str) -> str:
+    """holds (the test finds the seed's direction), level (no difference found), fails (the other direction)."""
+    word = found.split(" ", 1)[0]
+    if word in ("no", "not"):
+        return "no verdict"
+    if word == "level":
+        return "level"
+    return "holds" if word == expected else "fails"
+
+
+#: the seed's findings: (text, row a, row b, the direction the seed reports for a against b)
+FINDINGS = (
+    ("DT-All far above BC-All (DT-20 against naive BC)", "dt20", "bc", "above"),
+    ("DT-All far above BC-All (DT-3 against naive BC)", "dt3", "bc", "above"),
+    ("GMM above Gaussian (DT-20)", "dt20", "dt20-gaussian", "above"),
+    ("context helps (DT-20 against DT-1)", "dt20", "dt1", "above"),
+    ("context helps (DT-3 against DT-1)", "dt3", "dt1", "above"),
+    ("%BC 10% above naive BC", "pbc10", "bc", "above"),
+    ("%BC 10% below DT-20", "pbc10", "dt20", "below"),
+    ("%BC 25% above naive BC", "pbc25", "bc", "above"),
+    ("%BC 25% below DT-20", "pbc25", "dt20", "below"),
+    ("%BC 40% above naive BC", "pbc40", "bc", "above"),
+    ("%BC 40% below DT-20", "pbc40", "dt20", "below"),
+    ("the previous action hurts BC (naive BC against BC + previous action)", "bc", "bc-action", "above"),
+    ("the previous action hurts DT (DT-3 against DT-3 with it)", "dt3", "dt3-prev", "above"),
+)
 
 
 def findings(task: dict[str, Any]) -> list[str]:
-    k = _by_key(task["rows"])
+    k = {r["key"]: r for r in task["rows"]}
     out = []
-
-    def rate(key: str) -> str:
-        return _pct(k[key]["success_rate"]) if key in k else "—"
-
-    out.append(f"- DT-20 against naive BC: {_compare(k.get('dt20'), k.get('bc'))} ({rate('dt20')} vs {rate('bc')}; "
-               "the seed: far above).")
-    out.append(f"- GMM head against Gaussian (DT-20): {_compare(k.get('dt20'), k.get('dt20-gaussian'))} "
-               f"({rate('dt20')} vs {rate('dt20-gaussian')}; the seed: above on Lift).")
+    for text, a, b, expected in FINDINGS:
+        if a in k and b in k:
+            found = verdict(k[a], k[b])
+            out.append(f"- {text}: **{_holds(found, expected)}**: {k[a]['label']} {_pct(k[a]['success_mean'])} "
+                       f"against {k[b]['label']} {_pct(k[b]['success_mean'])}, {found}.")
     ctx = [key for key in ("dt1", "dt3", "dt10", "dt20") if key in k]
     if len(ctx) > 1:
-        steps = " → ".join(f"{k[c]['context']}: {rate(c)}" for c in ctx)
-        out.append(f"- Context length (K: success): {steps}; K=20 against K=1: "
-                   f"{_compare(k.get(ctx[-1]), k.get(ctx[0]))} (the seed: longer context helps on Lift, "
-                   "K=3 best on Can).")
-    for p in ("pbc10", "pbc25", "pbc40"):
-        if p in k:
-            out.append(f"- {k[p]['label']}: against naive BC {_compare(k[p], k.get('bc'))}, against DT-20 "
-                       f"{_compare(k[p], k.get('dt20'))} ({rate(p)}; the seed: between the two).")
+        out.append("- context length (K: mean success): " + " → ".join(
+            f"{k[c]['context']}: {_pct(k[c]['success_mean'])}" for c in ctx) + ".")
     return out
 
 
+def figure(task: dict[str, Any], path: Path) -> Path | None:
+    """Mean success with its interval per row, each seed's run as a dot, the seed's figure as a cross."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is missing (pip install -e '.[results]'): no figure", file=sys.stderr)
+        return None
+    rows = task["rows"][::-1]
+    fig, ax = plt.subplots(figsize=(7.5, 0.42 * len(rows) + 1.2))
+    for y, r in enumerate(rows):
+        mean, (lo, hi) = 100 * r["success_mean"], r["success_ci95"]
+        ax.barh(y, mean, color="#9ecae1", height=0.6)
+        ax.errorbar(mean, y, xerr=[[mean - 100 * lo], [100 * hi - mean]], fmt="none", ecolor="#08519c", capsize=3)
+        ax.plot([100 * x for x in r["success_rates"]], [y] * len(r["success_rates"]), "o", ms=3, color="#08306b")
+        if r.get("seed"):
+            ax.plot(r["seed"][0], y, "x", ms=8, mew=2, color="#d62728")
+    ax.set_yticks(range(len(rows)), [r["label"] for r in rows], fontsize=8)
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("success % (bar: mean of the seeds, line: 95% CI, dots: seeds, red x: the seed project's)")
+    ax.set_title(f"{task['task'].capitalize()}-All, generated at robomimic's tier proportions", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path) -> None:
+    seeds = ", ".join(map(str, meta["seeds"]))
+    first, last = meta["eval_seed"], meta["eval_seed"] + meta["episodes"] - 1
     lines = ["# Results: the seed's table on generated Lift-All and Can-All", "",
              "Written by `make reproduce` (scripts/reproduce.py); every figure below comes from that one run.", "",
-             f"- commit {meta['commit']}; wall time {meta['seconds'] / 60:.1f} min on {meta['cores']} cores"
-             + (" (**--tiny: a check that it runs, not results**)" if meta.get("tiny") else ""),
-             f"- each row: `dtdata train STORE --steps {meta['steps']} --eval-episodes {meta['episodes']} "
-             f"--workers {meta['workers']}` plus the row's options, evaluated on seeds 0–{meta['episodes'] - 1} "
-             "(the same for every row); success with its Wilson 95% interval; returns are semi-sparse "
+             f"- commit {meta['commit']}; {meta['seconds'] / 60:.1f} min of command time on {meta['cores']} cores "
+             "(summed over sittings when resumed)"
+             + (" (**--tiny: a check that it runs, not results**)" if meta.get("tiny") else "")
+             + (" (**QUICK: one seed, a quarter of the budget: a first look, not the table**)" if meta.get("quick") else ""),
+             f"- each row: `dtdata train STORE {' '.join(meta['budget'])} --seed S` plus the row's options, for "
+             f"training seeds S = {seeds}; each run evaluated on the same {meta['episodes']} episodes, env seeds "
+             f"{first}–{last}, used for nothing but this table.",
+             "- success per seed, their mean, and a 95% interval over training seeds and episodes (hierarchical "
+             "bootstrap: seeds resampled, then each drawn seed's episodes; dtdata.stats); returns are semi-sparse "
              "(r_t + d_t·max(H − t, 0)), as the seed's.",
-             "- the seed's figures: its slides (Lift-All; Can-All with its Small transformer where it has one, "
-             "the size trained here; its Large DT-3 reached 81% / 362 on Can).", ""]
+             "- findings: Welch's t-test on the per-seed success rates, two-sided, α = 0.05 (`dtdata compare`): "
+             "**holds** when it finds the seed's direction, **level** when it finds no difference, **fails** when "
+             "it finds the other direction.",
+             "- the seed's figures: its slides (Lift-All; Can-All with its Small transformer where it has one, the "
+             "size trained here; its Large DT-3 reached 81% / 362 on Can); its DT took the previous action.", ""]
     for task in tasks:
         sizes = ", ".join(f"{s.upper()} {n}" for s, n in task["sizes"].items())
-        lines += [f"## {task['task'].capitalize()}-All", "",
+        name = task["task"].capitalize()
+        lines += [f"## {name}-All", "",
                   f"Generated data: {sizes} demos (`dtdata generate --seed 0`), one store; "
-                  f"{task['seconds'] / 60:.1f} min for this task.", "", *_rows_table(task["rows"]), ""]
+                  f"{task['seconds'] / 60:.1f} min of command time for this task.", ""]
+        picture = figure(task, path.parent / f"RESULTS-{task['task']}.png")
+        if picture:
+            lines += [f"![{name}-All: success per row]({picture.name})", ""]
+        lines += [*_rows_table(task["rows"]), ""]
         if task["conditioning"]:
-            lines += [f"### Return conditioning ({task['best_dt']}, the best DT above; seeds from "
-                      f"{meta['conditioning_seed']}, not those it was picked on)", "",
+            lines += [f"### Return conditioning ({task['best_dt']}, the best DT above, its seed-{meta['seeds'][0]} run; "
+                      f"episodes from seed {meta['conditioning_seed']}, not those it was picked on)", "",
                       "| target | target return | success | Wilson 95% | achieved mean return |", "|---|---|---|---|---|"]
             lines += [f"| {c['target']} | {c['target_return']:.0f} | {_pct(c['success_rate'])} | "
                       f"{_ci(c['success_ci95'])} | {c['return_mean']:.0f} |" for c in task["conditioning"]]
@@ -99,8 +163,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
         if len(task["ranking"]) > 1:
             lines += ["### Which return picks the best %BC data (%BC 25% by steps)", "", *_rows_table(task["ranking"]), ""]
         lines += ["### The seed's findings here", "", *findings(task), ""]
-    lines += ["## Time per command", "", "| command | seconds |", "|---|---|"]
-    lines += [f"| {what} | {s:.0f} |" for what, s in meta["timings"] if not what.split(": ", 1)[-1].startswith("read ")]
+    lines += ["## Time per command (summed over sittings)", "", "| command | seconds |", "|---|---|"]
+    lines += [f"| {what} | {s:.0f} |" for what, s in meta["timings"]]
     path.write_text("\n".join(lines) + "\n")
 
 

@@ -1,13 +1,23 @@
-"""Shared fixtures: one small generated Lift dataset per test session (real robosuite rollouts)."""
+"""Shared fixtures: one small generated Lift dataset per test session (real robosuite rollouts).
+
+Under pytest-xdist (`make test` runs on every core) the expensive, read-only fixtures are built once per
+session, not once per worker: the first worker to need one builds it in the session's shared temporary
+folder under a file lock, and the others wait for it and read it (`shared`).
+"""
 
 from __future__ import annotations
 
+import json
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# Rich wraps tables at the terminal's width; a worker process has none. One width for every run of the tests.
+os.environ["COLUMNS"] = "200"
 
 GEN_SIZES = {"ph": 4, "mh": 6, "mg": 6}
 
@@ -20,13 +30,36 @@ def pytest_collection_modifyitems(items) -> None:
             item.add_marker(pytest.mark.sim)
 
 
+def shared(tmp_path_factory, name: str, build: Callable[[Path], Any], encode=None, decode=None) -> Any:
+    """build(folder) once per test session, whatever the number of xdist workers; its result (JSON-able after
+    `encode`) is handed to every worker (after `decode`). What it builds must only be read by the tests."""
+    from filelock import FileLock
+
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is None:  # one process: nothing to share
+        return build(tmp_path_factory.mktemp(name))
+    root = tmp_path_factory.getbasetemp().parent  # the session's folder, above every worker's own
+    folder, done = root / f"shared-{name}", root / f"shared-{name}.json"
+    with FileLock(str(root / f"shared-{name}.lock")):
+        if not done.is_file():
+            folder.mkdir(exist_ok=True)
+            value = build(folder)
+            done.write_text(json.dumps(encode(value) if encode else value))
+            return value
+    value = json.loads(done.read_text())
+    return decode(value) if decode else value
+
+
 @pytest.fixture(scope="session")
 def generated(tmp_path_factory) -> dict[str, Path]:
     """`dtdata generate` output: {"ph": path, "mh": path, "mg": path, "mg_dense": path}."""
     from dtdata.pipelines.generate import GenerateConfig, run
 
-    out = tmp_path_factory.mktemp("generated")
-    return run(GenerateConfig(out_dir=out, task="lift", seed=0, **GEN_SIZES)).files
+    def build(out: Path) -> dict[str, Path]:
+        return run(GenerateConfig(out_dir=out, task="lift", seed=0, **GEN_SIZES)).files
+
+    return shared(tmp_path_factory, "generated", build, encode=lambda files: {k: str(v) for k, v in files.items()},
+                  decode=lambda files: {k: Path(v) for k, v in files.items()})
 
 
 @pytest.fixture(scope="session")
@@ -34,6 +67,8 @@ def generated_store(generated, tmp_path_factory) -> Path:
     """The generated PH, MH and MG (sparse) files converted into one store. Copy it before changing it."""
     from dtdata.pipelines.convert import ConvertConfig, run
 
-    out = tmp_path_factory.mktemp("store") / "store"
-    run(ConvertConfig((generated["ph"], generated["mh"], generated["mg"]), out))
-    return out
+    def build(folder: Path) -> Path:
+        run(ConvertConfig((generated["ph"], generated["mh"], generated["mg"]), folder / "store"))
+        return folder / "store"
+
+    return shared(tmp_path_factory, "store", build, encode=str, decode=Path)

@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 from dtdata import schemas as S
 from dtdata.cli import app
 from dtdata.io.store import Store
+from tests.conftest import shared
 from tests.corpus import DEMOS, KINDS, LOW_DIM, TASKS, build, load
 from tests.h5compare import differences
 from tests.test_bad_input import snapshot
@@ -36,7 +37,12 @@ def corpus(tmp_path_factory):
     reuse = os.environ.get("DTDATA_TEST_CORPUS")  # a folder `python -m tests.corpus` made: skips the build
     if reuse:
         return load(Path(reuse))
-    return build(tmp_path_factory.mktemp("corpus"))
+
+    def made(folder: Path) -> str:
+        build(folder)
+        return str(folder)
+
+    return load(Path(shared(tmp_path_factory, "corpus", made)))  # built once, whatever the xdist workers
 
 
 def _cli(*args: str):

@@ -15,7 +15,8 @@ from reproduce_report import findings  # noqa: E402
 
 def _reproduce(out: Path, *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(SCRIPTS / "reproduce.py"), "--tiny", "--tasks", "lift", "--rows", "dt1",
-           "--episodes", "1", "--targets", "p10,max", "--out", str(out), "--results", str(out / "RESULTS.md"), *extra]
+           "--seeds", "0,1", "--episodes", "1", "--targets", "p10,max", "--out", str(out),
+           "--results", str(out / "RESULTS.md"), *extra]
     return subprocess.run(cmd, capture_output=True, text=True)
 
 
@@ -26,35 +27,48 @@ def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     text = (out / "RESULTS.md").read_text()
     assert "| DT-1 (GMM) | ph+mh+mg |" in text and "85% / 397" in text  # the seed's figure beside the row
     assert "### Return conditioning (dt1" in text and "| p10 |" in text and "| max |" in text
-    assert "--tiny: a check that it runs" in text
+    assert "--tiny: a check that it runs" in text and "training seeds S = 0, 1" in text
     results = json.loads((out / "results.json").read_text())
     (lift,) = results["tasks"]
+    (row,) = lift["rows"]
+    assert row["seeds"] == [0, 1] and len(row["success_rates"]) == 2 and row["eval_episodes"] == 1
     assert [c["target"] for c in lift["conditioning"]] == ["p10", "max"]
     stats = lift["conditioning"]
     assert stats[0]["target_return"] < stats[1]["target_return"]  # p10 of the training returns below their max
     assert all(c["episodes"] == 1 for c in stats)
-    trains = (out / "commands.log").read_text().count("$ dtdata train ")
-    assert trains == 1
+    log = (out / "commands.log").read_text()
+    assert log.count("$ dtdata train ") == 2 and "--seed 0" in log and "--seed 1" in log
+    assert "--eval-seed 100000" in log
+    runs = [json.loads((out / "lift" / "runs" / "dt1" / f"seed{s}" / "eval.json").read_text()) for s in (0, 1)]
+    assert [r["seed"] for r in runs] == [100000, 100000]  # every seed's run on the same evaluation episodes
+    seconds = results["meta"]["seconds"]
 
     again = _reproduce(out)  # the same command: finished runs are kept, nothing is trained or evaluated again
     assert again.returncode == 0, again.stderr
     log = (out / "commands.log").read_text()
-    assert log.count("$ dtdata train ") == 1 and log.count("$ dtdata evaluate ") == 2
+    assert log.count("$ dtdata train ") == 2 and log.count("$ dtdata evaluate ") == 2
+    assert json.loads((out / "results.json").read_text())["meta"]["seconds"] == seconds  # carried across sittings
 
     bad = _reproduce(out, "--rows", "dt7")
     assert bad.returncode != 0 and "unknown rows ['dt7']" in bad.stderr
 
 
-def _row(key, rate, lo, hi, context=1):
-    return {"key": key, "label": key, "context": context, "success_rate": rate, "success_ci95": [lo, hi]}
+def _row(key, rates, context=1):
+    return {"key": key, "label": key, "context": context, "success_rates": rates,
+            "success_mean": sum(rates) / len(rates)}
 
 
-def test_findings_compare_success_by_wilson_intervals():
-    task = {"rows": [_row("bc", 0.3, 0.2, 0.45), _row("dt1", 0.5, 0.36, 0.64),
-                     _row("dt20", 0.95, 0.85, 0.99, context=20), _row("dt20-gaussian", 0.9, 0.79, 0.96, context=20),
-                     _row("pbc25", 0.6, 0.46, 0.72)]}
+def test_findings_say_holds_level_or_fails_by_welchs_test():
+    task = {"rows": [_row("bc", [0.3, 0.35, 0.25]), _row("dt1", [0.5, 0.2, 0.8]),
+                     _row("dt20", [0.95, 0.9, 0.92], context=20), _row("dt20-gaussian", [0.9, 0.96, 0.94], context=20),
+                     _row("pbc25", [0.99, 0.97, 0.98]), _row("bc-action", [0.6, 0.7, 0.65])]}
     text = "\n".join(findings(task))
-    assert "DT-20 against naive BC: above (95% vs 30%" in text
-    assert "GMM head against Gaussian (DT-20): level (intervals overlap)" in text
-    assert "1: 50% → 20: 95%; K=20 against K=1: above" in text
-    assert "pbc25: against naive BC above, against DT-20 below" in text
+    assert "DT-All far above BC-All (DT-20 against naive BC): **holds**" in text
+    assert "GMM above Gaussian (DT-20): **level**" in text
+    assert "context helps (DT-20 against DT-1): **level**" in text  # DT-1's seeds disagree: no difference found
+    assert "%BC 25% below DT-20: **fails**" in text  # the test finds %BC-25% above DT-20
+    assert "the previous action hurts BC (naive BC against BC + previous action): **fails**" in text
+    assert "context length (K: mean success): 1: 50% → 20: 92%" in text
+    assert "DT-3" not in text  # rows not measured are not claimed
+    one = {"rows": [_row("bc", [0.3]), _row("dt20", [0.9], context=20)]}
+    assert "**no verdict**" in "\n".join(findings(one))

@@ -195,3 +195,28 @@ def test_selection_names_differ_by_rule(tmp_path):
                            {"reward": "dense", "sources": ("ph", "mh")})]
     assert names == ["top25-steps", "top25-steps-dense", "top25-steps-sparse", "top25-steps-jerk",
                      "top25-steps-dense-ph-mh"]
+
+
+def test_epochs_set_the_training_length_from_the_data(tmp_path):
+    """--epochs E: ceil(E x training steps / batch size) gradient steps; with --steps it is a usage error."""
+    from dtdata.pipelines.train_config import DEFAULT_STEPS
+
+    config = T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "run", epochs=2.5, batch_size=64)
+    assert config.gradient_steps(data_steps=1000) == 40  # ceil(2.5 * 1000 / 64) = ceil(39.06)
+    assert config.train_config(data_steps=64).steps == 3  # ceil(2.5)
+    assert config.gradient_steps(data_steps=1) == 1
+    assert T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r").gradient_steps(10_000) == DEFAULT_STEPS
+    assert T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r", steps=7).gradient_steps(10_000) == 7
+    bounded = T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r", epochs=10.0, min_steps=200, max_steps=900)
+    assert [bounded.gradient_steps(n) for n in (640, 6400, 64000)] == [200, 900, 900]  # 100, 1000, 10000 unbounded
+    with pytest.raises(ConfigError, match="--min-steps and --max-steps bound --epochs"):
+        T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r", max_steps=10)
+    with pytest.raises(ConfigError, match="need 1 <= --min-steps <= --max-steps"):
+        T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r", epochs=1.0, min_steps=10, max_steps=5)
+    with pytest.raises(ConfigError, match="--steps and --epochs both set the training length"):
+        T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r", steps=7, epochs=1.0)
+    for bad in (0, -1.0, float("inf")):
+        with pytest.raises(ConfigError, match="--epochs must be a number > 0"):
+            T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r", epochs=bad)
+    with pytest.raises(ConfigError, match="--eval-seed must be an integer >= 0"):
+        T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "r", eval_seed=-1)

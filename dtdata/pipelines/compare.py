@@ -1,16 +1,28 @@
-"""`dtdata compare`: the results of several runs side by side (what each trained on, how it did).
+"""`dtdata compare`: the results of several runs side by side (what each trained on, how it did), and what they
+say about the learners behind them.
 
-Reads each run folder's `run.json` and, when the run was evaluated, its `eval.json`; nothing is recomputed.
+Reads each run folder's `run.json` and, when the run was evaluated, its `eval.json`; nothing is retrained or
+replayed. Evaluated runs whose configuration differs only in the training seed (and the run folder, worker
+count and device, which change no result) form a group: per group each seed's success, their mean and a 95%
+interval over training seeds and episodes (a hierarchical bootstrap, dtdata.stats). With exactly two groups,
+whether the first is above, level with or below the second by Welch's t-test on the per-seed success rates
+(no verdict with fewer than two seeds a side). Runs evaluated on other episodes (seed, count, target, horizon)
+are other groups: only the same evaluation makes a comparison.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dtdata import stats
 from dtdata.errors import ConfigError, InputError
 from dtdata.io.runs import EvalRecord, RunRecord
+
+#: config fields that change no result: a group's runs may differ in these and in the seed
+NOT_THE_LEARNER = frozenset({"out", "seed", "workers", "device"})
 
 
 @dataclass(frozen=True)
@@ -47,15 +59,66 @@ class RunRow:
 
 
 @dataclass(frozen=True)
+class GroupRow:
+    """Evaluated runs that differ only in their training seed."""
+
+    name: str  # the first run's name
+    runs: tuple[str, ...]
+    summary: stats.SeedGroup
+
+
+@dataclass(frozen=True)
 class CompareResult:
     rows: list[RunRow] = field(default_factory=list)
+    groups: list[GroupRow] = field(default_factory=list)
+    verdict: stats.Verdict | None = None  # the first group against the second, when there are exactly two
 
     def to_dict(self) -> dict[str, Any]:
-        return {"runs": [asdict(r) for r in self.rows]}
+        return {"runs": [asdict(r) for r in self.rows], "groups": [asdict(g) for g in self.groups],
+                "verdict": None if self.verdict is None else asdict(self.verdict)}
 
 
 def run(config: CompareConfig) -> CompareResult:
-    return CompareResult([run_row(p) for p in config.runs])
+    rows = [run_row(p) for p in config.runs]
+    groups = seed_groups(config.runs)
+    verdict = None
+    if len(groups) == 2:
+        verdict = stats.compare_groups(groups[0].summary.success_rates, groups[1].summary.success_rates)
+    return CompareResult(rows, groups, verdict)
+
+
+def seed_groups(paths: tuple[Path, ...]) -> list[GroupRow]:
+    """The evaluated runs grouped by everything but their seed, in the order each group's first run came."""
+    keyed: dict[str, list[tuple[Path, RunRecord, EvalRecord]]] = {}
+    for path in paths:
+        ev = EvalRecord.read(path)
+        if ev is None:
+            continue
+        info = RunRecord.read(path)
+        keyed.setdefault(_learner_key(info, ev), []).append((path, info, ev))
+    out = []
+    for members in keyed.values():
+        seeds = [int(info.config.get("seed", 0)) for _, info, _ in members]
+        if len(set(seeds)) < len(seeds):
+            dupes = sorted(str(p) for p, info, _ in members if seeds.count(int(info.config.get("seed", 0))) > 1)
+            raise InputError(f"runs {', '.join(dupes)} are the same configuration with the same seed: "
+                             "compare one of them", file=members[0][0])
+        successes = [[bool(r["success"]) for r in ev.raw.get("rows", [])] for _, _, ev in members]
+        returns = [[float(r["return"]) for r in ev.raw.get("rows", [])] for _, _, ev in members]
+        if any(not s for s in successes):
+            raise InputError("eval.json has no per-episode rows; evaluate the run again", file=members[0][0])
+        out.append(GroupRow(name=members[0][1].name or members[0][0].name,
+                            runs=tuple(str(p) for p, _, _ in members),
+                            summary=stats.seed_group(seeds, successes, returns)))
+    return out
+
+
+def _learner_key(info: RunRecord, ev: EvalRecord) -> str:
+    """What makes two runs the same learner under the same evaluation: the config but for NOT_THE_LEARNER,
+    and the evaluation's episodes (first seed, count, target, horizon)."""
+    config = {k: v for k, v in info.config.items() if k not in NOT_THE_LEARNER}
+    evaluation = {k: ev.raw.get(k) for k in ("seed", "episodes", "target_return_spec", "horizon")}
+    return json.dumps({"config": config, "eval": evaluation}, sort_keys=True, default=str)
 
 
 def run_row(path: Path) -> RunRow:

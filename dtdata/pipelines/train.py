@@ -182,7 +182,7 @@ def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,
     shutil.rmtree(run_dir / ROLLOUTS_DIR, ignore_errors=True)
     arrays = data.arrays
     model_config = config.model_config(int(arrays.states.shape[1]), int(arrays.actions.shape[1]))
-    train_config = config.train_config()
+    train_config = config.train_config(data_steps=int(arrays.states.shape[0]))
     scale = config.rtg_scale
     if scale is None:
         largest = float(np.abs(episode_returns(arrays.rewards, arrays.offsets)).max())
@@ -230,7 +230,7 @@ def _evaluate(config: TrainPipelineConfig, run_dir: Path, progress: Progress | N
     from dtdata.pipelines import evaluate
 
     result = evaluate.run(evaluate.EvaluateConfig(run_dir, episodes=config.eval_episodes, workers=config.workers,
-                                                  horizon=config.eval_horizon), progress)
+                                                  horizon=config.eval_horizon, seed=config.eval_seed), progress)
     _add_eval_metrics(run_dir / METRICS, result)
     return result
 

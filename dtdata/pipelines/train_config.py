@@ -7,6 +7,7 @@ as one ConfigError naming the CLI option.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,8 @@ from dtdata import quality as Q
 from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.errors import ConfigError
+
+DEFAULT_STEPS = 3000  # gradient steps when neither --steps nor --epochs is given
 
 
 @dataclass(frozen=True)
@@ -37,7 +40,10 @@ class TrainPipelineConfig:
     task: str | None = None
     store: Path | None = None  # where HDF5 inputs are converted to; None: RUN_DIR/store
     obs_keys: tuple[str, ...] = S.DEFAULT_OBS_KEYS
-    steps: int = 3000
+    steps: int | None = None  # gradient steps; None: from `epochs` if given, else DEFAULT_STEPS
+    epochs: float | None = None  # training length in passes over the training steps: ceil(E * steps / batch)
+    min_steps: int = 1  # bounds of the gradient steps --epochs gives
+    max_steps: int | None = None
     batch_size: int = 64
     # above the DT reference's 1e-4 (tuned for 100k steps): measured best for runs of a few thousand steps
     lr: float = 5e-4
@@ -47,6 +53,7 @@ class TrainPipelineConfig:
     rtg_scale: float | None = None  # None: 1 / the largest absolute training return
     eval_episodes: int = 50  # 0: do not evaluate
     eval_horizon: int | None = None
+    eval_seed: int = 0  # evaluation episode i is played with env seed eval_seed + i
     workers: int = 1
 
     def __post_init__(self) -> None:
@@ -78,6 +85,18 @@ class TrainPipelineConfig:
             raise ConfigError(f"--workers must be an integer >= 1, got {self.workers!r}")
         if self.eval_horizon is not None and self.eval_horizon < 1:
             raise ConfigError(f"--horizon must be >= 1, got {self.eval_horizon}")
+        if self.steps is not None and self.epochs is not None:
+            raise ConfigError("--steps and --epochs both set the training length; give one")
+        if self.epochs is not None and not (isinstance(self.epochs, int | float) and math.isfinite(self.epochs)
+                                            and self.epochs > 0):
+            raise ConfigError(f"--epochs must be a number > 0, got {self.epochs!r}")
+        if (self.min_steps != 1 or self.max_steps is not None) and self.epochs is None:
+            raise ConfigError("--min-steps and --max-steps bound --epochs; give --epochs too")
+        if not isinstance(self.min_steps, int) or self.min_steps < 1 or (
+                self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < self.min_steps)):
+            raise ConfigError(f"need 1 <= --min-steps <= --max-steps, got {self.min_steps!r} and {self.max_steps!r}")
+        if isinstance(self.eval_seed, bool) or not isinstance(self.eval_seed, int) or self.eval_seed < 0:
+            raise ConfigError(f"--eval-seed must be an integer >= 0, got {self.eval_seed!r}")
         if self.rtg_scale is not None and not self.rtg_scale > 0:
             raise ConfigError(f"rtg_scale must be > 0, got {self.rtg_scale}")
         self.model_config(state_dim=1, act_dim=1)
@@ -94,13 +113,24 @@ class TrainPipelineConfig:
         except ValueError as exc:
             raise usage_error(exc) from None
 
-    def train_config(self) -> Any:
+    def gradient_steps(self, data_steps: int | None = None) -> int:
+        """The training length: --steps, or --epochs passes over `data_steps` training steps (within
+        --min-steps and --max-steps), or the default."""
+        if self.steps is not None:
+            return self.steps
+        if self.epochs is not None and data_steps is not None:
+            steps = max(self.min_steps, math.ceil(self.epochs * data_steps / self.batch_size))
+            return steps if self.max_steps is None else min(steps, self.max_steps)
+        return DEFAULT_STEPS
+
+    def train_config(self, data_steps: int | None = None) -> Any:
         from dtdata.learn.trainer import TrainConfig
 
+        steps = self.gradient_steps(data_steps)
         try:
-            return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr,
+            return TrainConfig(steps=steps, batch_size=self.batch_size, lr=self.lr,
                                warmup_steps=self.warmup_steps, seed=self.seed, device=self.device,
-                               log_every=max(1, min(100, self.steps // 50)))
+                               log_every=max(1, min(100, steps // 50)))
         except ValueError as exc:
             raise usage_error(exc) from None
 
