@@ -296,6 +296,9 @@ class _Where:
     def membership(self, left: ast.AST, right: ast.AST, node: ast.AST) -> pl.Expr:
         if isinstance(right, ast.List | ast.Tuple | ast.Set):
             values = [self.literal(e) for e in right.elts]
+            kinds = {"text" if isinstance(v, str) else "bool" if isinstance(v, bool) else "number" for v in values}
+            if len(kinds) > 1:
+                raise self.fail(right, f"list members must be of one kind (this list mixes {' and '.join(sorted(kinds))})")
             return self.expr(left).is_in(values)
         name = self.column(right)
         if name in self.schema and isinstance(self.schema[name], pl.List | pl.Array):

@@ -14,14 +14,17 @@ Z95 = 1.959963984540054  # standard normal quantile of 0.975
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (95% for the default z); (0, 1) when n = 0."""
+    """The Wilson score interval of a binomial proportion (95% for the default z); (0, 1) when n = 0. Its ends
+    are exactly 0 with no success and exactly 1 with no failure (the formula's rounding leaves ~1e-17)."""
     if n <= 0:
         return (0.0, 1.0)
     p = successes / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    low = 0.0 if successes <= 0 else max(0.0, centre - half)
+    high = 1.0 if successes >= n else min(1.0, centre + half)
+    return (low, high)
 
 
 @dataclass(frozen=True)

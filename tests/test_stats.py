@@ -76,3 +76,53 @@ def test_verdicts():
     one = compare_groups([0.9], [0.1, 0.2, 0.1])
     assert one.verdict == "no verdict" and one.p is None
     assert "Welch" in one.test
+
+
+def test_wilson_at_the_edges():
+    from dtdata.stats import wilson_interval
+
+    assert wilson_interval(0, 0) == (0.0, 1.0) and wilson_interval(0, -1) == (0.0, 1.0)
+    assert wilson_interval(1, 1)[1] == 1.0 and wilson_interval(1, 1)[0] == pytest.approx(0.2065493, abs=1e-6)
+    assert wilson_interval(0, 1) == (0.0, pytest.approx(0.7934507, abs=1e-6))
+    for n in range(1, 60):  # never past [0, 1], whatever the float rounding at k = n or k = 0
+        assert wilson_interval(n, n)[1] == 1.0 and wilson_interval(0, n)[0] == 0.0
+
+
+def test_summary_of_no_episodes_is_an_error():
+    from dtdata.stats import summarise_rows
+
+    with pytest.raises(ValueError, match=r"^no episodes to summarise$"):
+        summarise_rows([])
+
+
+def test_seed_level_quantiles_are_the_binomials():
+    """40 seeds of one episode each, half successful: the bootstrap of the mean is binomial(40, 1/2) / 40, whose
+    2.5% and 97.5% quantiles are 14/40 and 26/40."""
+    assert hierarchical_interval([[True]] * 20 + [[False]] * 20) == (14 / 40, 26 / 40)
+
+
+def test_every_episode_can_be_drawn_and_one_episode_is_enough():
+    low, high = hierarchical_interval([[True, False]])  # episode 0 is the only success
+    assert low == 0.0 and high == 1.0
+    assert hierarchical_interval([[True], [False, True]])[1] == 1.0
+    with pytest.raises(ValueError, match=r"^every training seed needs at least one evaluation episode$"):
+        hierarchical_interval([])
+
+
+def test_the_bootstrap_seed_fixes_the_interval():
+    seeds = [episodes(0.3, 7), episodes(0.6, 9), episodes(0.5, 8)]
+    few = hierarchical_interval(seeds, draws=40)
+    assert few == hierarchical_interval(seeds, draws=40) == hierarchical_interval(seeds, draws=40, seed=0)
+    assert few != hierarchical_interval(seeds, draws=40, seed=1)
+    g = seed_group([0, 1, 2], seeds, [[1.0]] * 3, draws=40)
+    assert g.success_ci95 == few  # the draws reach the interval
+    with pytest.raises(ValueError, match=r"^one list of episodes per training seed, and at least one seed$"):
+        seed_group([], [], [])
+
+
+def test_equal_spreads_are_tested_not_taken_for_certain():
+    verdict = compare_groups([0.1, 0.3], [0.2, 0.4])  # the same variance on both sides
+    assert verdict.verdict == "level" and verdict.p == pytest.approx(st.ttest_ind([0.1, 0.3], [0.2, 0.4],
+                                                                                  equal_var=False).pvalue)
+    assert compare_groups([0.5, 0.5], [0.5, 0.5]).p == 1.0
+    assert compare_groups([1.0, 1.0], [0.5, 0.5]).p == 0.0
