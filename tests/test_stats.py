@@ -121,8 +121,8 @@ def test_the_bootstrap_seed_fixes_the_interval():
 
 
 def test_equal_spreads_are_tested_not_taken_for_certain():
-    verdict = compare_groups([0.1, 0.3], [0.2, 0.4])  # the same variance on both sides
-    assert verdict.verdict == "level" and verdict.p == pytest.approx(st.ttest_ind([0.1, 0.3], [0.2, 0.4],
+    verdict = compare_groups([0.0, 0.5], [0.25, 0.75])  # exactly the same variance on both sides
+    assert verdict.verdict == "level" and verdict.p == pytest.approx(st.ttest_ind([0.0, 0.5], [0.25, 0.75],
                                                                                   equal_var=False).pvalue)
     assert compare_groups([0.5, 0.5], [0.5, 0.5]).p == 1.0
     assert compare_groups([1.0, 1.0], [0.5, 0.5]).p == 0.0

@@ -81,3 +81,50 @@ def test_top_and_ranking_edges(eps):
     ties = pl.DataFrame({"episode": [5, 3, 4], "r": [None, 1.0, 1.0]})
     assert Q.ranked(ties, "r")["episode"].to_list() == [3, 4, 5]  # ties by episode id, the null last
     assert Q._floor(0.29 * 100) == 29 and Q._floor(2.9999999999) == 3 and Q._floor(2.99999) == 2
+
+
+def test_more_edges_of_the_language(eps):
+    assert Q.filter_episodes(eps, where=pl.col("length") > 15)["episode"].to_list() == [1, 2]  # an expression too
+    assert Q.filter_episodes(eps, "length in [+10]")["episode"].to_list() == [0]
+    with pytest.raises(ConfigError, match=r"^--where: list members must be literals: \"-'ph'\""):
+        Q.filter_episodes(eps, "source in [-'ph']")
+    with pytest.raises(ConfigError, match=r"list members must be of one kind \(this list mixes bool and number\)"):
+        Q.filter_episodes(eps, "success in [True, 1]")
+    with pytest.raises(ConfigError) as info:
+        Q.filter_episodes(eps, "source > 3")
+    polars_first_line = str(info.value).split("cannot be evaluated: ", 1)[1]
+    assert polars_first_line and polars_first_line != "None" and "compar" in polars_first_line.lower()
+    assert Q.parse_top("0.5%") == 0.005
+
+
+def test_rank_statistics_of_two_and_of_the_tiers():
+    two = pl.DataFrame({"episode": [0, 1], "source": ["ph", "mg"], "length": [5, 9], "success": [True, False],
+                        "return.dense": [2.0, 1.0]})
+    assert Q.rank_correlations(two, "dense") == {"success": pytest.approx(1.0), "speed": None,
+                                                 "tier": pytest.approx(1.0)}
+    three = pl.DataFrame({"episode": [0, 1, 2], "source": ["ph", "ph", "ph"], "length": [5, 6, 7],
+                          "success": [True, True, True], "return.dense": [0.0, 10.0, 20.0],
+                          "percentile.dense": [0.0, 50.0, 100.0]})
+    (row,) = Q.source_summary(three, "dense")
+    assert (row["return_p10"], row["return_p50"], row["return_p90"]) == (2.0, 10.0, 18.0)  # linear interpolation
+
+
+def test_scores_registry_errors_and_judging_order():
+    import numpy as np
+
+    from dtdata import scores as SC
+
+    with pytest.raises(ConfigError) as info:
+        SC.get("speed")
+    assert str(info.value).endswith("unknown score 'speed' (known: " + ", ".join(SC.SCORES) + ")")
+    assert SC.available(SC.get("return-rate"), ["action"]) == \
+        "score 'return-rate' needs steps column 'reward.dense' (run `dtdata relabel` first)"
+    assert SC.available(SC.get("idle"), ["action"]) == "score 'idle' needs steps column 'obs.robot0_eef_pos'"
+    assert SC.available(SC.get("bc-loglik"), ["action"]) == "score 'bc-loglik' needs steps column 'obs.*'"
+    assert SC.available(SC.get("bc-loglik"), ["action", "obs.object"]) is None
+    truth = np.array([3.0, 2.0, 1.0, 0.0])
+    scores = {"jerk": np.array([1.0, 2.0, 3.0, 4.0]), "zz-other": truth.copy(), "length": truth.copy(),
+              "idle": truth.copy()}
+    judged = SC.judge(scores, truth)
+    assert [j.score for j in judged] == ["length", "idle", "jerk", "zz-other"]  # baseline, registry order, others
+    assert judged[1].rho == judged[0].rho and judged[1].beats_baseline is False  # level with it: no win

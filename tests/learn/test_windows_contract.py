@@ -47,6 +47,7 @@ def test_bad_arrays_get_exact_errors():
         ((s, a, r, np.array([0, 3, 8], np.int64) - np.array([0, 0, 1])), "offsets must start at 0 and end at 8"),
         ((s, a, r, np.array([0, 3, 3, 8])), "offsets must be strictly increasing (no empty episodes); episode 1 is empty"),
         ((s, a, r, np.array([0, 5, 3, 8])), "offsets must be strictly increasing (no empty episodes); episode 1 is empty"),
+        ((s, a, r, np.array([0, 1, 1, 8])), "offsets must be strictly increasing (no empty episodes); episode 1 is empty"),
     ]
     for args, message in cases:
         with pytest.raises(ValueError) as info:
