@@ -32,10 +32,10 @@ test: install $(ORACLE)
 
 # Mutation testing of the pure modules against the fast tests (pyproject.toml [tool.mutmut]); the score and
 # every survivor, with why it is harmless, are in TESTING.md (scripts/mutation_report.py checks the list).
+# Results are kept in mutants/: a later run redoes only what changed (rm -rf mutants to start over).
 mutate: install
 	$(BIN)/python -m pip install --quiet -c constraints.txt mutmut
-	rm -rf mutants
-	$(BIN)/mutmut run --max-children 2 || true
+	$(BIN)/mutmut run --max-children 2
 	$(BIN)/python scripts/mutation_report.py
 
 lint: install

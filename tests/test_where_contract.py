@@ -128,3 +128,11 @@ def test_scores_registry_errors_and_judging_order():
     judged = SC.judge(scores, truth)
     assert [j.score for j in judged] == ["length", "idle", "jerk", "zz-other"]  # baseline, registry order, others
     assert judged[1].rho == judged[0].rho and judged[1].beats_baseline is False  # level with it: no win
+
+
+def test_no_parts_combine_to_an_empty_frame_of_the_full_schema():
+    empty = Q.combine_stats([], ["dense", "semi-sparse"], success=True)
+    assert empty.height == 0 and dict(empty.schema) == {
+        "episode": pl.Int64, Q.STEPS_SEEN: pl.Int64, "return.dense": pl.Float64, "return.semi_sparse": pl.Float64,
+        "success": pl.Boolean, "success_step": pl.Int64}
+    assert list(Q.combine_stats([], ["dense"], success=False).columns) == ["episode", Q.STEPS_SEEN, "return.dense"]
