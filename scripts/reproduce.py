@@ -178,13 +178,13 @@ def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episo
         copy = runs / f"{best['key']}@{target}"
         command = ["evaluate", str(copy), "--target-return", target, "--episodes", str(episodes),
                    "--seed", str(CONDITIONING_SEED), "--workers", str(workers), "--no-record"]
-        if _done(copy, command, "eval.json") is None:
+        what = f"{task}: {best['key']} at target {target}"
+        seconds = _done(copy, command, "eval.json")
+        if seconds is None:  # a copy of the run, evaluated at this target
             shutil.copytree(source, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json", "reproduce.json"))
-            seconds = run(*command, what=f"{task}: {best['key']} at target {target}")
+            seconds = run(*command, what=what)
             _stamp(copy, command, seconds)
-        else:
-            seconds = _done(copy, command, "eval.json") or 0.0
-        run.timings.append((f"{task}: {best['key']} at target {target}", seconds))
+        run.timings.append((what, seconds))
         ev = json.loads((copy / "eval.json").read_text())
         out.append({"target": target, "target_return": ev["target_return"], "success_rate": ev["success_rate"],
                     "success_ci95": ev["success_ci95"], "return_mean": ev["return_mean"], "episodes": ev["episodes"]})
