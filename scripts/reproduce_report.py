@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dtdata.stats import compare_groups
+from dtdata.stats import Verdict, compare_groups
 
 
 def _pct(rate: float | None) -> str:
@@ -43,22 +43,15 @@ def _rows_table(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
-def verdict(a: dict[str, Any] | None, b: dict[str, Any] | None) -> str:
-    """a's success against b's by Welch's t-test on the per-seed rates: above, level, below or no verdict."""
-    if not a or not b:
-        return "not measured"
-    v = compare_groups(a["success_rates"], b["success_rates"])
+def _said(v: Verdict) -> str:
     return v.verdict if v.p is None else f"{v.verdict} (p = {v.p:.2g})"
 
 
-def _holds(found: str, expected: str) -> str:
+def _holds(v: Verdict, expected: str) -> str:
     """holds (the test finds the seed's direction), level (no difference found), fails (the other direction)."""
-    word = found.split(" ", 1)[0]
-    if word in ("no", "not"):
-        return "no verdict"
-    if word == "level":
-        return "level"
-    return "holds" if word == expected else "fails"
+    if v.verdict in ("level", "no verdict"):
+        return v.verdict
+    return "holds" if v.verdict == expected else "fails"
 
 
 #: the seed's findings: (text, row a, row b, the direction the seed reports for a against b)
@@ -84,9 +77,9 @@ def findings(task: dict[str, Any]) -> list[str]:
     out = []
     for text, a, b, expected in FINDINGS:
         if a in k and b in k:
-            found = verdict(k[a], k[b])
-            out.append(f"- {text}: **{_holds(found, expected)}**: {k[a]['label']} {_pct(k[a]['success_mean'])} "
-                       f"against {k[b]['label']} {_pct(k[b]['success_mean'])}, {found}.")
+            v = compare_groups(k[a]["success_rates"], k[b]["success_rates"])
+            out.append(f"- {text}: **{_holds(v, expected)}**: {k[a]['label']} {_pct(k[a]['success_mean'])} "
+                       f"against {k[b]['label']} {_pct(k[b]['success_mean'])}, {_said(v)}.")
     ctx = [key for key in ("dt1", "dt3", "dt10", "dt20") if key in k]
     if len(ctx) > 1:
         out.append("- context length (K: mean success): " + " → ".join(

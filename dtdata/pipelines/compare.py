@@ -79,22 +79,21 @@ class CompareResult:
 
 
 def run(config: CompareConfig) -> CompareResult:
-    rows = [run_row(p) for p in config.runs]
-    groups = seed_groups(config.runs)
+    records = [(p, RunRecord.read(p), EvalRecord.read(p)) for p in config.runs]  # each file read once
+    rows = [_row(p, info, ev) for p, info, ev in records]
+    groups = seed_groups(records)
     verdict = None
     if len(groups) == 2:
         verdict = stats.compare_groups(groups[0].summary.success_rates, groups[1].summary.success_rates)
     return CompareResult(rows, groups, verdict)
 
 
-def seed_groups(paths: tuple[Path, ...]) -> list[GroupRow]:
+def seed_groups(records: list[tuple[Path, RunRecord, EvalRecord | None]]) -> list[GroupRow]:
     """The evaluated runs grouped by everything but their seed, in the order each group's first run came."""
     keyed: dict[str, list[tuple[Path, RunRecord, EvalRecord]]] = {}
-    for path in paths:
-        ev = EvalRecord.read(path)
+    for path, info, ev in records:
         if ev is None:
             continue
-        info = RunRecord.read(path)
         keyed.setdefault(_learner_key(info, ev), []).append((path, info, ev))
     out = []
     for members in keyed.values():
@@ -122,7 +121,10 @@ def _learner_key(info: RunRecord, ev: EvalRecord) -> str:
 
 
 def run_row(path: Path) -> RunRow:
-    info = RunRecord.read(path)
+    return _row(path, RunRecord.read(path), EvalRecord.read(path))
+
+
+def _row(path: Path, info: RunRecord, ev: EvalRecord | None) -> RunRow:
     try:
         if info.model is None:
             raise KeyError("model")
@@ -138,11 +140,10 @@ def run_row(path: Path) -> RunRow:
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"run.json lacks {exc}; was it written by `dtdata train`?", file=path) from None
-    return RunRow(**row, **_evaluation(path))
+    return RunRow(**row, **_evaluation(ev))
 
 
-def _evaluation(path: Path) -> dict[str, Any]:
-    ev = EvalRecord.read(path)
+def _evaluation(ev: EvalRecord | None) -> dict[str, Any]:
     if ev is None:
         return {"evaluated": False}
     return {

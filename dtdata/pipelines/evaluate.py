@@ -99,6 +99,7 @@ class EvaluateResult:
     rows: list[dict[str, Any]] = field(default_factory=list)
     obs_mode: str = "robomimic"  # the observation semantics the policy was fed
     obs_mode_from: str = "default"  # where it came from: "fidelity" (of the training sources), "config", "default"
+    success_step_mean: float | None = None  # mean 1-based step of the first success, over the successful episodes
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -233,7 +234,7 @@ def summarise(config: EvaluateConfig, spec: Any, rollouts: list[Any], rollouts_p
         successes=s.successes, success_rate=s.success_rate, success_ci95=s.success_ci95,
         return_mean=s.return_mean, return_std=s.return_std, length_mean=s.length_mean,
         target_return=spec.target_return, horizon=spec.horizon, seconds=seconds, rows=rows,
-        obs_mode=spec.obs_mode, obs_mode_from=obs_mode_from,
+        obs_mode=spec.obs_mode, obs_mode_from=obs_mode_from, success_step_mean=s.success_step_mean,
     )
 
 
@@ -249,7 +250,6 @@ def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: RunReco
         "target_return_spec": config.target_return,
         "seed": config.seed,
         "workers": config.workers,
-        "success_step_mean": summarise_rows(result.rows).success_step_mean,
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **d,
     }
