@@ -10,9 +10,15 @@ Every stage is a plain dtdata command a user could type (generate, convert, rela
 run one after another on both cores; one store per task is shared by all its rows. A run whose folder holds the
 outcome of the same command is kept and not run again, so an interrupted reproduction resumes; each command's
 wall time is kept beside its run (`reproduce.json`), so the time of a table finished over several sittings is
-the sum of its commands'.
+the sum of its commands' (their CPU seconds are kept too: on a busy machine wall time overstates the cost).
+Each finished run's records (its stamp, run.json, eval.json, metrics.parquet) are also copied to RECORDS
+(`results/` for the whole table, committed beside RESULTS.md): a later sitting on another machine takes a run
+from there instead of training it again, and every figure in RESULTS.md can be traced to its run's eval.json.
+Rows are run in order of what the findings need first (RUN_ORDER); `--report` writes RESULTS.md from the runs
+finished so far without running anything.
 
     python scripts/reproduce.py                        # the whole table (make reproduce)
+    python scripts/reproduce.py --report               # RESULTS.md from the runs finished so far
     python scripts/reproduce.py --quick                # 1 seed, 20 episodes, a quarter of the budget (QUICK=1)
     python scripts/reproduce.py --tiny --tasks lift --rows bc,dt3   # a few-minute check that it all runs
 """
@@ -22,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -70,6 +77,11 @@ RANKINGS: tuple[Row, ...] = (
     Row("pbc25-dense", "%BC 25% by dense return", ("--model", "bc", "--top", "25%", "--by", "steps", "--reward", "dense")),
     Row("pbc25-sparse", "%BC 25% by sparse return", ("--model", "bc", "--top", "25%", "--by", "steps", "--reward", "sparse")),
 )
+#: the order rows are trained in, so that an unfinished table holds what the findings need first
+RUN_ORDER = ("bc", "dt3", "dt3-prev", "pbc10", "dt20", "dt1", "bc-action", "dt20-gaussian", "dt1-ph", "pbc25",
+             "pbc40", "dt10", "dt20-det", "pbc25-dense", "pbc25-sparse")
+#: what a finished run keeps in RECORDS (not its checkpoint or rollouts)
+RECORD_FILES = ("reproduce.json", "run.json", "eval.json", "metrics.parquet")
 TARGETS = ("p10", "p50", "p95", "max")
 SEEDS = (0, 1, 2)
 EVAL_SEED = 100_000  # the table's evaluation episodes: env seeds EVAL_SEED .. EVAL_SEED + episodes - 1
@@ -77,64 +89,116 @@ EVAL_SEED = 100_000  # the table's evaluation episodes: env seeds EVAL_SEED .. E
 CONDITIONING_SEED = 200_000
 #: the training length rule: BUDGET epochs of the row's training steps, within [MIN_STEPS, MAX_STEPS]
 BUDGET, MIN_STEPS, MAX_STEPS = 10.0, 1500, 4000
+CHECKPOINT = "checkpoint.pt"
 
 FULL = {"lift": {"ph": 20, "mh": 30, "mg": 150}, "can": {"ph": 20, "mh": 30, "mg": 390}}
 TINY = {"lift": {"ph": 2, "mh": 6, "mg": 3}, "can": {"ph": 2, "mh": 6, "mg": 3}}
 
 
 class Runner:
-    """Runs dtdata commands, logging each with its wall time; stops at the first failure."""
+    """Runs dtdata commands, logging each with its wall and CPU time; stops at the first failure.
 
-    def __init__(self, dtdata: list[str], log: Path) -> None:
-        self.dtdata, self.log = dtdata, log
+    Commands are stamped with the work folder written as `$OUT`, so a run recorded under one --out is found again
+    under another; with `dry` (--report) nothing is run and unfinished steps are skipped."""
+
+    def __init__(self, dtdata: list[str], out: Path, records: Path | None, dry: bool = False) -> None:
+        self.dtdata, self.out, self.records, self.dry = dtdata, out, records, dry
+        self.log = out / "commands.log"
         self.timings: list[tuple[str, float]] = []
+        self.cpu = 0.0
 
-    def __call__(self, *args: str, what: str) -> float:
+    def __call__(self, *args: str, what: str) -> tuple[float, float]:
         cmd = [*self.dtdata, *args]
         print(f"== {what}: dtdata {' '.join(args)}", flush=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _children_cpu()
         done = subprocess.run(cmd, capture_output=True, text=True)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, _children_cpu() - c0
         with self.log.open("a") as f:
-            f.write(f"$ dtdata {' '.join(args)}\n{done.stdout}{done.stderr}[{seconds:.1f} s, exit {done.returncode}]\n")
+            f.write(f"$ dtdata {' '.join(args)}\n{done.stdout}{done.stderr}[{seconds:.1f} s, {cpu:.1f} s CPU, "
+                    f"exit {done.returncode}]\n")
         if done.returncode != 0:
             sys.exit(f"error: `dtdata {' '.join(args)}` failed (exit {done.returncode}): "
                      f"{(done.stderr.strip().splitlines() or ['no output'])[-1]}  (log: {self.log})")
-        print(f"   {seconds:.1f} s", flush=True)
-        return seconds
+        print(f"   {seconds:.1f} s ({cpu:.1f} s CPU)", flush=True)
+        return seconds, cpu
+
+    def portable(self, command: list[str]) -> list[str]:
+        return [c.replace(str(self.out), "$OUT") for c in command]
+
+    def record_of(self, folder: Path) -> Path | None:
+        if self.records is None:
+            return None
+        try:
+            return self.records / folder.relative_to(self.out)
+        except ValueError:
+            return None
 
 
-def _done(folder: Path, command: list[str], product: str) -> float | None:
-    """The seconds the finished command took, if `folder` holds its `product`; else None (and a clean folder)."""
-    stamp = folder / "reproduce.json"
-    if (folder / product).exists() and stamp.is_file():
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _matches(stamp: Path, command: list[str]) -> dict[str, Any] | None:
+    if stamp.is_file():
         saved = json.loads(stamp.read_text())
         if saved.get("command") == command:
-            return float(saved.get("seconds", 0.0))
-    shutil.rmtree(folder, ignore_errors=True)
+            return saved
     return None
 
 
-def _stamp(folder: Path, command: list[str], seconds: float) -> None:
+def _done(run: Runner, folder: Path, command: list[str], product: str) -> dict[str, Any] | None:
+    """The finished command's stamp if `folder` holds its `product`, restoring the folder from RECORDS when only
+    they hold it; else None (and a clean folder)."""
+    key = run.portable(command)
+    if (folder / product).exists() and (saved := _matches(folder / "reproduce.json", key)):
+        return saved
+    record = run.record_of(folder)
+    if record is not None and (record / product).exists() and (saved := _matches(record / "reproduce.json", key)):
+        shutil.rmtree(folder, ignore_errors=True)
+        shutil.copytree(record, folder)
+        return saved
+    if not run.dry:
+        shutil.rmtree(folder, ignore_errors=True)
+    return None
+
+
+def _stamp(run: Runner, folder: Path, command: list[str], seconds: float, cpu: float, keep: bool) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "reproduce.json").write_text(json.dumps({"command": command, "seconds": seconds}))
+    (folder / "reproduce.json").write_text(json.dumps({"command": run.portable(command), "seconds": seconds,
+                                                       "cpu_seconds": cpu}))
+    record = run.record_of(folder) if keep else None
+    if record is not None:  # staged beside and renamed into place, as the runs themselves are
+        staging = record.with_name(record.name + ".staging")
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        for name in RECORD_FILES:
+            if (folder / name).is_file():
+                shutil.copy2(folder / name, staging / name)
+        shutil.rmtree(record, ignore_errors=True)
+        staging.rename(record)
 
 
-def step(run: Runner, folder: Path, command: list[str], product: str, what: str) -> float:
-    """Run `command` unless `folder` already holds its finished product; its seconds either way."""
-    seconds = _done(folder, command, product)
-    if seconds is None:
-        seconds = run(*command, what=what)
-        _stamp(folder, command, seconds)
-    run.timings.append((what, seconds))
-    return seconds
+def step(run: Runner, folder: Path, command: list[str], product: str, what: str, keep: bool = False) -> bool:
+    """Run `command` unless `folder` (or RECORDS, for a kept step) already holds its finished product; whether
+    it is finished (with --report, unfinished steps are skipped)."""
+    saved = _done(run, folder, command, product)
+    if saved is None:
+        if run.dry:
+            return False
+        seconds, cpu = run(*command, what=what)
+        _stamp(run, folder, command, seconds, cpu, keep)
+        saved = {"seconds": seconds, "cpu_seconds": cpu}
+    run.timings.append((what, float(saved.get("seconds", 0.0))))
+    run.cpu += float(saved.get("cpu_seconds", 0.0))
+    return True
 
 
 def prepare_store(run: Runner, task: str, sizes: dict[str, int], work: Path, workers: int) -> Path:
     data, store, prep = work / "data", work / "store", work / "prepared"
     gen = ["generate", str(data), "--task", task, "--seed", "0", "--workers", str(workers),
            *(x for s in ("ph", "mh", "mg") for x in (f"--{s}", str(sizes[s])))]
-    if _done(data, gen, f"{task}_mg.hdf5") is None:  # new data: the store built from the old is stale
+    if _done(run, data, gen, f"{task}_mg.hdf5") is None and not run.dry:  # new data: the old store is stale
         shutil.rmtree(store, ignore_errors=True)
         shutil.rmtree(prep, ignore_errors=True)
     step(run, data, gen, f"{task}_mg.hdf5", f"{task}: generate")
@@ -147,16 +211,19 @@ def prepare_store(run: Runner, task: str, sizes: dict[str, int], work: Path, wor
 
 
 def train_row(run: Runner, task: str, row: Row, store: Path, runs: Path, common: list[str],
-              seeds: tuple[int, ...]) -> dict[str, Any]:
-    """The row trained and evaluated once per seed; its per-seed runs and their group summary."""
+              seeds: tuple[int, ...]) -> dict[str, Any] | None:
+    """The row trained and evaluated once per seed; its per-seed runs and their group summary (None when no
+    seed's run is finished, with --report)."""
     from dtdata.pipelines import compare
 
     folders = []
     for seed in seeds:
         run_dir = runs / row.key / f"seed{seed}"
         command = ["train", str(store), "--out", str(run_dir), *row.args, "--seed", str(seed), *common]
-        step(run, run_dir, command, "eval.json", f"{task}: {row.label} (seed {seed})")
-        folders.append(run_dir)
+        if step(run, run_dir, command, "eval.json", f"{task}: {row.label} (seed {seed})", keep=True):
+            folders.append(run_dir)
+    if not folders:
+        return None
     result = compare.run(compare.CompareConfig(tuple(folders)))
     (group,) = result.groups
     first = result.rows[0]
@@ -179,12 +246,16 @@ def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episo
         command = ["evaluate", str(copy), "--target-return", target, "--episodes", str(episodes),
                    "--seed", str(CONDITIONING_SEED), "--workers", str(workers), "--no-record"]
         what = f"{task}: {best['key']} at target {target}"
-        seconds = _done(copy, command, "eval.json")
-        if seconds is None:  # a copy of the run, evaluated at this target
+        saved = _done(run, copy, command, "eval.json")
+        if saved is None:
+            if run.dry or not (source / CHECKPOINT).is_file():  # --report, or its run came from RECORDS
+                continue
             shutil.copytree(source, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json", "reproduce.json"))
-            seconds = run(*command, what=what)
-            _stamp(copy, command, seconds)
-        run.timings.append((what, seconds))
+            seconds, cpu = run(*command, what=what)
+            _stamp(run, copy, command, seconds, cpu, keep=True)
+            saved = {"seconds": seconds, "cpu_seconds": cpu}
+        run.timings.append((what, float(saved.get("seconds", 0.0))))
+        run.cpu += float(saved.get("cpu_seconds", 0.0))
         ev = json.loads((copy / "eval.json").read_text())
         out.append({"target": target, "target_return": ev["target_return"], "success_rate": ev["success_rate"],
                     "success_ci95": ev["success_ci95"], "return_mean": ev["return_mean"], "episodes": ev["episodes"]})
@@ -204,15 +275,18 @@ def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict
     common = [*budget_args(args), "--eval-episodes", str(args.episodes), "--eval-seed", str(args.eval_seed),
               "--workers", str(args.workers)]
     wanted = [r for r in ROWS + (RANKINGS if args.rankings else ()) if not args.rows or r.key in args.rows]
-    rows = [train_row(run, task, r, store, work / "runs", common, args.seeds) for r in wanted]
+    trained = {r.key: train_row(run, task, r, store, work / "runs", common, args.seeds)
+               for r in sorted(wanted, key=lambda r: RUN_ORDER.index(r.key))}
+    rows = [trained[r.key] for r in wanted if trained[r.key] is not None]  # in the table's order
     table = [r for r in rows if r["key"] in {x.key for x in ROWS}]
     ranking = [r for r in rows if r["key"] in {"pbc25", *(x.key for x in RANKINGS)}]
     dts = [r for r in table if r["model"] == "dt" and r["data"] != "ph"]
     best = max(dts, key=lambda r: (r["success_mean"], r["return_mean"]), default=None)
     cond = conditioning(run, task, best, work / "runs", args.episodes, args.workers, args.targets) if best else []
     seconds = sum(s for _, s in run.timings[start:])
+    missing = [r.label for r in wanted if trained[r.key] is None or len(trained[r.key]["seeds"]) < len(args.seeds)]
     return {"task": task, "sizes": sizes, "rows": table, "ranking": ranking, "best_dt": best and best["key"],
-            "conditioning": cond, "seconds": seconds}
+            "conditioning": cond, "seconds": seconds, "unfinished": missing}
 
 
 def _commit() -> str:
@@ -245,6 +319,11 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true",
                         help="1 seed, 20 episodes, a quarter of the training budget: a first look in under an hour")
     parser.add_argument("--tiny", action="store_true", help="tiny data, 20 steps, 2 episodes: checks that it runs")
+    parser.add_argument("--records", type=Path, default=None,
+                        help="where each finished run's records are kept and taken from (default results/ for the "
+                             "whole table; none with --quick or --tiny)")
+    parser.add_argument("--report", action="store_true",
+                        help="run nothing: RESULTS.md from the runs finished so far (in OUT or RECORDS)")
     parser.add_argument("--dtdata", default=os.environ.get("DT", ""), help="dtdata command (default: this Python's)")
     args = parser.parse_args()
     args.rows = {r for r in args.rows.split(",") if r}
@@ -263,13 +342,15 @@ def main() -> None:
     tasks = [t for t in args.tasks.split(",") if t]
     if bad := [t for t in tasks if t not in sizes]:
         parser.error(f"unknown tasks {bad}; tasks are {sorted(sizes)}")
+    if args.records is None and not (args.quick or args.tiny):
+        args.records = Path("results")
     args.out.mkdir(parents=True, exist_ok=True)
     dtdata = args.dtdata.split() or [sys.executable, "-m", "dtdata.cli"]
-    run = Runner(dtdata, args.out / "commands.log")
+    run = Runner(dtdata, args.out, args.records, dry=args.report)
     commit, t0 = _commit(), time.perf_counter()
     results = [reproduce_task(run, t, args, sizes[t]) for t in tasks]
     meta = {"commit": commit, "sitting_seconds": time.perf_counter() - t0,
-            "seconds": sum(s for _, s in run.timings), "budget": budget_args(args), "episodes": args.episodes,
+            "seconds": sum(s for _, s in run.timings), "cpu_seconds": run.cpu, "budget": budget_args(args), "episodes": args.episodes,
             "eval_seed": args.eval_seed, "seeds": list(args.seeds), "workers": args.workers, "cores": os.cpu_count(),
             "tiny": args.tiny, "quick": args.quick, "timings": run.timings, "conditioning_seed": CONDITIONING_SEED}
     (args.out / "results.json").write_text(json.dumps({"meta": meta, "tasks": results}, indent=1))

@@ -122,7 +122,7 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
     lines = ["# Results: the seed's table on generated Lift-All and Can-All", "",
              "Written by `make reproduce` (scripts/reproduce.py); every figure below comes from that one run.", "",
              f"- commit {meta['commit']}; {meta['seconds'] / 60:.1f} min of command time on {meta['cores']} cores "
-             "(summed over sittings when resumed)"
+             f"(summed over sittings when resumed; {meta.get('cpu_seconds', 0) / 3600:.1f} CPU-hours)"
              + (" (**--tiny: a check that it runs, not results**)" if meta.get("tiny") else "")
              + (" (**QUICK: one seed, a quarter of the budget: a first look, not the table**)" if meta.get("quick") else ""),
              f"- each row: `dtdata train STORE {' '.join(meta['budget'])} --seed S` plus the row's options, for "
@@ -146,6 +146,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
         if picture:
             lines += [f"![{name}-All: success per row]({picture.name})", ""]
         lines += [*_rows_table(task["rows"]), ""]
+        if task.get("unfinished"):
+            lines += ["Not finished yet (rows without all their seeds): " + "; ".join(task["unfinished"]) + ".", ""]
         if task["conditioning"]:
             lines += [f"### Return conditioning ({task['best_dt']}, the best DT above, its seed-{meta['seeds'][0]} run; "
                       f"episodes from seed {meta['conditioning_seed']}, not those it was picked on)", "",

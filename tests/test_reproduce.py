@@ -22,8 +22,10 @@ def _reproduce(out: Path, *extra: str) -> subprocess.CompletedProcess:
 
 def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     out = tmp_path / "rep"
-    first = _reproduce(out)
+    first = _reproduce(out, "--records", str(out / "records"))
     assert first.returncode == 0, first.stderr
+    assert sorted(p.name for p in (out / "records" / "lift" / "runs" / "dt1" / "seed0").iterdir()) == [
+        "eval.json", "metrics.parquet", "reproduce.json", "run.json"]
     text = (out / "RESULTS.md").read_text()
     assert "| DT-1 (GMM) | ph+mh+mg |" in text and "85% / 397" in text  # the seed's figure beside the row
     assert "### Return conditioning (dt1" in text and "| p10 |" in text and "| max |" in text
@@ -43,11 +45,20 @@ def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     assert [r["seed"] for r in runs] == [100000, 100000]  # every seed's run on the same evaluation episodes
     seconds = results["meta"]["seconds"]
 
-    again = _reproduce(out)  # the same command: finished runs are kept, nothing is trained or evaluated again
+    again = _reproduce(out, "--records", str(out / "records"))  # the same command: finished runs are kept, nothing is trained or evaluated again
     assert again.returncode == 0, again.stderr
     log = (out / "commands.log").read_text()
     assert log.count("$ dtdata train ") == 2 and log.count("$ dtdata evaluate ") == 2
     assert json.loads((out / "results.json").read_text())["meta"]["seconds"] == seconds  # carried across sittings
+
+    # another machine: a fresh work folder and the records of the first; --report runs nothing
+    elsewhere = tmp_path / "elsewhere"
+    report = _reproduce(elsewhere, "--records", str(out / "records"), "--report")
+    assert report.returncode == 0, report.stderr
+    assert not (elsewhere / "commands.log").exists() or "$ dtdata" not in (elsewhere / "commands.log").read_text()
+    moved = json.loads((elsewhere / "results.json").read_text())["tasks"][0]
+    assert moved["rows"][0]["success_rates"] == row["success_rates"] and moved["unfinished"] == []
+    assert [c["target"] for c in moved["conditioning"]] == ["p10", "max"]
 
     bad = _reproduce(out, "--rows", "dt7")
     assert bad.returncode != 0 and "unknown rows ['dt7']" in bad.stderr
