@@ -9,6 +9,15 @@
 Opening reads the manifest only; `episodes` reads one task's episodes table; `Selection.steps` reads only the
 named columns of only the selected episodes (the episode filter is pushed into pyarrow's dataset scan).
 Nothing here writes to the store: `dtdata quality` and `dtdata select` do.
+
+For other learners: `Selection.transitions` gives n-step transitions (after `dtdata returns`), and
+`mix_windows` / `mix_transitions` draw batches from several selections at fixed ratios, optionally prioritised:
+
+    demos = ds.select(sources="ph")
+    rollouts = open_store("run/rollouts").select(mask="success")
+    sampler = mix_transitions([MixPart("demos", demos, 0.75), MixPart("rollouts", rollouts, 0.25)],
+                              priority="percentile.semi_sparse", alpha=0.6, beta=0.4)
+    batch = sampler.sample(64)   # .batch (obs, action, ret, next_obs, discount), .source, .index, .weights
 """
 
 from __future__ import annotations
@@ -25,6 +34,9 @@ from dtdata import schemas as S
 from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
+from dtdata.pipelines.mixing_data import MixPart, mix_transitions, mix_windows
+
+__all__ = ["Dataset", "MixPart", "Selection", "mix_transitions", "mix_windows", "open_store"]
 
 
 def open_store(path: str | Path) -> Dataset:
@@ -167,6 +179,14 @@ class Selection:
         table = _in_episode_order(table)
         specs = self.store.column_specs(self.task)
         return {c: column_to_numpy(table.column(c), specs[c].shape if c in specs else None) for c in columns}
+
+    def transitions(self, reward: str = "semi-sparse", obs_keys: Sequence[str] = S.DEFAULT_OBS_KEYS):
+        """The selected episodes as n-step transitions for a Q-learner (`dtdata returns` computes the targets):
+        a `dtdata.learn.transitions.TransitionArrays`; `TransitionSampler(arrays).sample(B)` gives
+        (obs, action, ret, next_obs, discount) batches."""
+        from dtdata.pipelines.transitions_data import load_transitions
+
+        return load_transitions(self.store, self.task, self.episode_ids, self.lengths, reward, tuple(obs_keys))
 
 
 def _manifest_stamp(path: Path) -> tuple[int, int] | None:

@@ -138,26 +138,48 @@ def convert(
 @app.command()
 def export(
     store: Annotated[Path, typer.Argument(help="Store folder.")],
-    format: Annotated[str, typer.Option("--format", help="robomimic (one converted file, bit-exact) or lerobot.")] = "robomimic",
+    format: Annotated[str, typer.Option("--format", help="robomimic (one converted file, bit-exact), lerobot or minari.")] = "robomimic",
     source: Annotated[str | None, typer.Option(help="ph, mh or mg: the source whose file to write.")] = None,
     file: Annotated[str | None, typer.Option("--file", help="The converted file's name, when a source has several.")] = None,
     task: Annotated[str | None, typer.Option(help="Task, when the store has several.")] = None,
-    out_file: Annotated[Path | None, typer.Option("--out", help="Output file (default: ./<original name>); a folder for lerobot.")] = None,
+    out_file: Annotated[Path | None, typer.Option("--out", help=(
+        "Output file (default: ./<original name>); a folder for lerobot; for minari the datasets root "
+        "(default: MINARI_DATASETS_PATH or ~/.minari/datasets), the dataset going to DIR/<dataset id>."))] = None,
     force: Annotated[bool, typer.Option(help="Replace an existing output.")] = False,
-    select: Annotated[str | None, typer.Option(help="lerobot: only a selection's (or filter key's) episodes.")] = None,
-    where: Annotated[str | None, typer.Option(help="lerobot: only episodes for which this holds, e.g. 'percentile.dense >= 50'.")] = None,
-    reward: Annotated[str | None, typer.Option(help="lerobot: the relabelled reward of next.reward (default: the recorded one).")] = None,
+    select: Annotated[str | None, typer.Option(help="lerobot, minari: only a selection's (or filter key's) episodes.")] = None,
+    where: Annotated[str | None, typer.Option(help="lerobot, minari: only episodes for which this holds, e.g. 'percentile.dense >= 50'.")] = None,
+    reward: Annotated[str | None, typer.Option(help=(
+        "lerobot: the relabelled reward of next.reward (default: the recorded one); minari: the rewards "
+        "(default: semi-sparse)."))] = None,
     state_keys: Annotated[str | None, typer.Option("--state-keys", help="lerobot: comma-separated low-dim obs keys of observation.state.")] = None,
     fps: Annotated[int, typer.Option(help="lerobot: frames per second (timestamps).")] = 20,
     task_text: Annotated[str | None, typer.Option("--task-text", help="lerobot: the task's text (default: the env name).")] = None,
+    dataset_id: Annotated[str | None, typer.Option("--dataset-id", help=(
+        "minari: the dataset id, (namespace/)name-vN (default: dtdata/<task>/<reward>-v0)."))] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Write a converted file back in the robomimic layout, or chosen episodes as a LeRobot v3.0 dataset."""
+    """Write a converted file back in the robomimic layout, or chosen episodes as a LeRobot v3.0 or Minari dataset."""
     from dtdata.pipelines import export as pipeline
 
     keys = tuple(k.strip() for k in state_keys.split(",")) if state_keys is not None else None
     result = _call(lambda: pipeline.run(pipeline.ExportConfig(
-        store, out_file, source, file, task, format, force, select, where, reward, keys, fps, task_text)))
+        store, out_file, source, file, task, format, force, select, where, reward, keys, fps, task_text,
+        dataset_id=dataset_id)))
+    if format == "minari":
+        summary = {"path": str(result.path), "dataset_id": result.dataset_id, "task": result.task,
+                   "episodes": result.episodes, "steps": result.steps, "reward": result.reward,
+                   "observation_keys": list(result.observation_keys), "left_out": list(result.left_out),
+                   "terminated": result.terminated,
+                   "truncated": result.truncated}
+        if as_json:
+            _print_json(summary)
+            return
+        out.print(f"wrote {result.path} (Minari dataset {result.dataset_id}: {result.episodes} episodes, "
+                  f"{result.steps} steps, reward {result.reward}; {result.terminated} end at a success, "
+                  f"{result.truncated} truncated)")
+        if result.left_out:
+            out.print(f"obs keys without next_obs, left out: {', '.join(result.left_out)}")
+        return
     if format == "lerobot":
         summary = {"path": str(result.path), "task": result.task, "episodes": result.episodes,
                    "frames": result.frames, "reward": result.reward, "state_keys": list(result.state_keys),
@@ -372,6 +394,32 @@ def _print_quality(result: Any) -> None:
                          ["score", "episodes", "ρ", "AUROC", "beats length"], rows))
 
 
+@app.command(name="returns")
+def returns_(
+    store: Annotated[Path, typer.Argument(help="Store folder.")],
+    reward: Annotated[list[str] | None, typer.Option(
+        "--reward", help="Relabelled reward, repeatable (default: every relabelled reward).")] = None,
+    gamma: Annotated[float, typer.Option(help="Discount γ in [0, 1].")] = 0.99,
+    n: Annotated[int, typer.Option("--n", help="Steps of the n-step return (DQfD: 10).")] = 10,
+    task: Annotated[str | None, typer.Option(help="Only this task (default: every task).")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Discounted return-to-go and n-step returns (with bootstrap step and discount γ^n, 0 where the episode ends
+    first) of relabelled rewards, as steps columns for Q-learners."""
+    from dtdata.pipelines import returns as pipeline
+    from dtdata.returns import ReturnParams
+
+    result = _call(lambda: pipeline.run(pipeline.ReturnsConfig(store, tuple(reward or ()), ReturnParams(gamma, n),
+                                                               task)))
+    if as_json:
+        _print_json(result.to_dict())
+        return
+    rows = [[t.task, t.reward, t.gamma, t.n, "up to date" if t.up_to_date else "computed", t.episodes, t.steps,
+             _num(t.mean_discounted_start), _pct(t.bootstrapped)] for t in result.tasks]
+    out.print(_table(f"returns in {result.store}", ["task", "reward", "γ", "n", "status", "episodes", "steps",
+                                                   "mean G_0", "bootstrapped"], rows))
+
+
 @app.command(name="select")
 def select_episodes(
     store: Annotated[Path, typer.Argument(help="Store folder.")],
@@ -504,12 +552,24 @@ def train(
         "Steps per evaluation episode (default: the sources', PH 400, MH 500, MG 400; --horizon is the older "
         "spelling)."))] = None,
     workers: Annotated[int, typer.Option(help="Worker processes for relabelling and evaluation.")] = 1,
+    mix: Annotated[str | None, typer.Option(help=(
+        "Draw every batch from several sources at fixed ratios, e.g. demos:0.75,RUN_DIR/rollouts:0.25. A source is "
+        "demos (the episodes the other options choose), a source or filter key of the store, or a store or run "
+        "folder (its rollouts), optionally PATH#MASK."))] = None,
+    priority: Annotated[str | None, typer.Option(help=(
+        "Draw windows by an episodes or steps column (PER: p^alpha), e.g. percentile.semi_sparse."))] = None,
+    alpha: Annotated[float, typer.Option(help="PER exponent alpha of --priority (DT's loss is not reweighted).")] = 0.6,
+    prompt: Annotated[int, typer.Option(help=(
+        "DT: prepend a K-step segment of another demonstration to every window (Prompt-DT); 0: none."))] = 0,
+    prompt_from: Annotated[str | None, typer.Option(help=(
+        "Demonstrations the prompts come from, named as a --mix source (e.g. ph); default: the training data."))] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Train DT or a BC baseline; given HDF5 files, convert, relabel, rank, train and evaluate in one go."""
     digest.start_all(inputs)  # a store folder is skipped; see convert
     from dtdata.pipelines import compare as compare_pipeline
     from dtdata.pipelines import train as pipeline
+    from dtdata.pipelines.mixing_data import parse_mix
     from dtdata.quality import parse_top
 
     def go():
@@ -521,6 +581,8 @@ def train(
             top_by=by, score=score, sources=_split_list(sources), task=task, store=store, obs_keys=_split_list(obs_keys) or DEFAULT_OBS_KEYS,
             steps=steps, epochs=epochs, min_steps=min_steps, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
             eval_episodes=eval_episodes, eval_seed=eval_seed, eval_horizon=horizon, workers=workers,
+            mix=None if mix is None else tuple(parse_mix(mix)), priority=priority, alpha=alpha,
+            prompt=prompt, prompt_from=prompt_from,
         )
         with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
@@ -551,6 +613,9 @@ def evaluate(
     record: Annotated[bool, typer.Option(help="Record the rollouts as a store in RUN_DIR/rollouts.")] = True,
     engine: Annotated[str, typer.Option(help="local (process pool) or ray (rollouts on a Ray cluster).")] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster address for --engine ray (default: RAY_ADDRESS, else a local Ray).")] = None,
+    prompt_from: Annotated[str | None, typer.Option(help=(
+        "A prompted policy's demonstrations to prompt from (a source such as ph or mg, a filter key, a store "
+        "folder[#MASK]); default: those it was trained with. Each episode's prompt is drawn by its seed."))] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Play the run's policy in robosuite: success rate with a 95% Wilson interval, returns, recorded rollouts."""
@@ -559,7 +624,8 @@ def evaluate(
 
     def go():
         config = pipeline.EvaluateConfig(run_dir, episodes=episodes, target_return=target_return, workers=workers,
-                                         horizon=horizon, seed=seed, record=record, engine=engine, address=address)
+                                         horizon=horizon, seed=seed, record=record, engine=engine, address=address,
+                                         prompt_from=prompt_from)
         with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
 

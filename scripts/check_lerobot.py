@@ -3,8 +3,9 @@
 
 Loads the export with `LeRobotDataset(repo_id, root=DIR)`, iterates a torch DataLoader over every frame and
 compares each with the store (read here with pyarrow alone, not through dtdata), then loads the episodes at or
-above a percentile of the exported reward (LeRobot's `episodes=` filter) and iterates those. Exits 1 on any
-mismatch.
+above a percentile of the exported reward (LeRobot's `episodes=` filter) and iterates those, and deletes an
+episode with LeRobot's own `delete_episodes` (behind `lerobot-edit-dataset`), checking that the result loads with
+statistics equal to numpy's. Exits 1 on any mismatch.
 
     python scripts/check_lerobot.py STORE EXPORT_DIR [--reward semi-sparse] [--percentile 50]
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -107,6 +109,60 @@ def check_filtered(repo: str, root: Path, reward: str, percentile: float) -> int
     return int(len(ds) != want or frames != want or seen != set(pick))
 
 
+#: features delete_episodes renumbers while copying each kept episode's statistics as they were
+RENUMBERED = ("index", "episode_index")
+
+
+def all_frames(ds: LeRobotDataset, features: list[str]) -> dict[str, np.ndarray]:
+    got: dict[str, list] = {}
+    for batch in torch.utils.data.DataLoader(ds, batch_size=64, shuffle=False, num_workers=0):
+        for k in features:
+            got.setdefault(k, []).append(batch[k])
+    return {k: torch.cat(v).numpy().astype(np.float64) for k, v in got.items()}
+
+
+def check_deleted(ds: LeRobotDataset, root: Path, delete: int) -> int:
+    """LeRobot's own editing tool deletes an episode; the result loads, its frames are the others' and its
+    stats.json, which LeRobot rebuilds from the per-episode `stats/...` columns, equals numpy's over them (min,
+    max, mean, std, count; LeRobot's quantiles are count-weighted means of the episodes' own, so only reported)."""
+    from lerobot.datasets.dataset_tools import delete_episodes
+
+    out = root.parent / f"{root.name}-deleted"
+    shutil.rmtree(out, ignore_errors=True)
+    new = delete_episodes(ds, [delete], output_dir=out, repo_id=f"dtdata/{out.name}")
+    new = LeRobotDataset(f"dtdata/{out.name}", root=out)
+    feats = [k for k, f in new.meta.features.items() if f["dtype"] != "string"]
+    old, now = all_frames(ds, feats), all_frames(new, feats)
+    keep = old["episode_index"] != delete
+    bad = int(new.meta.total_episodes != ds.meta.total_episodes - 1 or len(now["action"]) != int(keep.sum()))
+    same = all(np.array_equal(now[k], old[k][keep]) for k in ("observation.state", "action", "next.reward"))
+    bad += int(not same)
+    stats = new.meta.stats or {}
+    worst, quant = 0.0, 0.0
+    missing = [k for k in feats if k not in stats]
+    for k in feats:
+        if k in missing or k in RENUMBERED:
+            continue
+        x = now[k]
+        image = new.meta.features[k]["dtype"] in ("image", "video")
+        axes = (0, 2, 3) if image else 0
+        rows = x if image else x.reshape(len(x), -1)
+        want = {"min": rows.min(axes), "max": rows.max(axes), "mean": rows.mean(axes), "std": rows.std(axes)}
+        for name, value in want.items():
+            got = np.asarray(stats[k][name], np.float64).reshape(value.shape)
+            worst = max(worst, float(np.abs(got - value).max() / max(1.0, float(np.abs(value).max()))))
+        bad += int(int(np.asarray(stats[k]["count"]).reshape(-1)[0]) != len(x))
+        if not image:
+            q = np.asarray(stats[k]["q50"], np.float64).reshape(-1)
+            quant = max(quant, float(np.abs(q - np.quantile(rows, 0.5, axis=0)).max()))
+    print(f"delete_episodes([{delete}]): {new.meta.total_episodes} episodes, {new.meta.total_frames} frames, the "
+          f"others' frames {'unchanged' if same else 'CHANGED'}; stats.json rebuilt for {len(stats)} features "
+          f"(missing: {', '.join(missing) or 'none'}); largest relative difference of min/max/mean/std from "
+          f"numpy's ({', '.join(RENUMBERED)} apart): {worst:.3g}; q50 (LeRobot's count-weighted mean of episode medians) off numpy's median by "
+          f"up to {quant:.3g}")
+    return bad + int(bool(missing) or worst > 1e-6)
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("store", type=Path)
@@ -129,6 +185,7 @@ def main() -> int:
     bad = check_all(ds, a.store, a.task, reward_col)
     if a.reward is not None:
         bad += check_filtered(repo, a.export, a.reward, a.percentile)
+    bad += check_deleted(ds, a.export, delete=1)
     print("OK" if bad == 0 else f"FAILED ({bad} problems)")
     return int(bad != 0)
 

@@ -143,6 +143,37 @@ def test_stats_are_those_of_the_frames(exported):
     assert set(stats["next.reward"]) == {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
 
 
+def test_episodes_carry_their_own_stats_as_lerobot_writes_them(exported, image_store, tmp_path):
+    """`stats/<feature>/<stat>` columns in meta/episodes (LeRobot's `save_episode`), per episode equal to numpy's
+    over its frames; LeRobot's `delete_episodes` rebuilds stats.json from them (`make check-lerobot`)."""
+    eps = pq.read_table(exported / lr.EPISODES_PATH).to_pydict()
+    data = _data(exported)
+    feats = json.loads((exported / lr.INFO_PATH).read_text())["features"]
+    stat_names = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
+    assert {k for k in eps if k.startswith("stats/")} == {f"stats/{f}/{s}" for f in feats for s in stat_names}
+    ep_index = np.asarray(data["episode_index"].to_pylist())
+    for name in ("observation.state", "action", "next.reward", "next.done", "frame_index"):
+        rows = _rows(data[name]).reshape(42, -1).astype(np.float64)
+        for i, n in enumerate(eps["length"]):
+            mine = rows[ep_index == i]
+            assert eps[f"stats/{name}/count"][i] == [n]
+            np.testing.assert_allclose(eps[f"stats/{name}/mean"][i], mine.mean(0), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(eps[f"stats/{name}/std"][i], mine.std(0), rtol=1e-9, atol=1e-12)
+            np.testing.assert_array_equal(eps[f"stats/{name}/min"][i], mine.min(0))
+            np.testing.assert_array_equal(eps[f"stats/{name}/max"][i], mine.max(0))
+            np.testing.assert_allclose(eps[f"stats/{name}/q90"][i], np.quantile(mine, 0.9, axis=0), rtol=1e-12)
+    assert eps["stats/frame_index/max"] == [[n - 1] for n in eps["length"]]
+    out = tmp_path / "img"
+    export(ExportConfig(image_store, out, format="lerobot"))
+    img_eps = pq.read_table(out / lr.EPISODES_PATH)
+    frames = column_to_numpy(Store.open(image_store).read_steps("lift", ["obs.agentview_image"], episodes=[1])
+                             .sort_by("step")["obs.agentview_image"], (32, 32, 3))
+    mean = np.asarray(img_eps["stats/observation.images.agentview/mean"][1].as_py())
+    assert mean.shape == (3, 1, 1)  # LeRobot's per-channel shape, over [0, 1]
+    np.testing.assert_allclose(mean.ravel(), (frames / 255).mean((0, 1, 2)), rtol=1e-12)
+    assert img_eps["stats/observation.images.agentview/count"][1].as_py() == [5]
+
+
 def test_reservoir_quantiles_stay_close_beyond_its_size():
     rng = np.random.default_rng(3)
     rows = rng.normal(size=(4 * lr.RESERVOIR_ROWS, 2)) * [1.0, 10.0]

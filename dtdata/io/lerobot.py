@@ -6,7 +6,9 @@ Layout (LeRobot's `datasets/utils.py`): `meta/info.json`, `meta/stats.json`, `me
 passes `data_files_size_in_mb`. Camera frames are LeRobot image features: PNG bytes in the data files
 (`struct<bytes, path>`, as Hugging Face `datasets.Image` stores them), exactly as the store holds them.
 
-Statistics are computed while writing, in bounded memory: min, max, mean, std (population) and count exactly;
+Statistics are computed while writing, in bounded memory, of the dataset (`meta/stats.json`) and of each episode
+(`stats/<feature>/<stat>` columns of `meta/episodes`, as LeRobot's writer adds them): min, max, mean, std
+(population) and count exactly;
 the quantiles q01..q99 of a low-dim feature from a uniform reservoir of at most `RESERVOIR_ROWS` frames
 (exact when the dataset is no longer), those of an image feature exactly, from per-channel histograms of its
 256 levels.
@@ -156,6 +158,16 @@ class ImageStats:
         return stats
 
 
+def episode_stat_columns(name: str, feature: Feature, arr: np.ndarray) -> dict[str, list]:
+    """One episode's statistics of a feature as LeRobot's writer adds them to meta/episodes
+    (`save_episode`: `flatten_dict({"stats": episode_stats})`): a `stats/<feature>/<stat>` column per statistic,
+    of the same shapes as stats.json's; `dataset_tools.delete_episodes` and `aggregate_stats` rebuild stats.json
+    from them."""
+    stats = ImageStats(feature.shape[-1]) if feature.dtype == "image" else LowDimStats(int(np.prod(feature.shape)))
+    stats.update(arr)
+    return {f"stats/{name}/{k}": v for k, v in stats.result().items()}
+
+
 def quantile_key(q: float) -> str:
     return f"q{round(q * 100):02d}"
 
@@ -209,9 +221,11 @@ class LeRobotWriter:
         values["index"] = np.arange(self.frames, self.frames + n, dtype=np.int64)
         values["task_index"] = np.full(n, task_index, dtype=np.int64)
         arrays = []
+        episode_stats: dict[str, Any] = {}
         for name, feature in self.features.items():
             arr = values[name] if feature.dtype == "image" else np.asarray(values[name], np.dtype(feature.dtype))
             self.stats[name].update(arr)  # of the values as written
+            episode_stats.update(episode_stat_columns(name, feature, arr))
             arrays.append(self._to_arrow(arr, feature))
         table = pa.Table.from_arrays(arrays, schema=self.schema)
         if self.writer is None:
@@ -224,7 +238,7 @@ class LeRobotWriter:
             "episode_index": ep, "tasks": [self.tasks[task_index]], "length": n,
             "data/chunk_index": self.chunk, "data/file_index": self.file,
             "dataset_from_index": self.frames, "dataset_to_index": self.frames + n,
-            "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **extra,
+            "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **extra, **episode_stats,
         })
         self.frames += n
 

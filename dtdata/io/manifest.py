@@ -9,7 +9,8 @@ Per task the manifest holds: `env_name`; `sources` (source -> its `env_args`); `
 converted robomimic file); `columns` (steps column -> its `ColumnSpec`); `rewards` (relabelled reward -> its
 definition); `quality` (reward -> the parameters its quality columns were computed with); `selections`
 (name -> `SelectionRecord`); `rows` (a token that changes whenever the task's episodes change); `replay` (the
-provenance of the last relabel).
+provenance of the last relabel); `returns` (reward -> γ, n and the basis of its discounted and n-step return
+columns: the reward definition and `rows` they were computed from).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from dtdata import schemas as S
 
 QUALITY_KEY = "quality"
 OBS_KEY = "obs"
+#: per task: reward -> the parameters (γ, n) and basis of its discounted and n-step return columns
+RETURNS_KEY = "returns"
 #: per task: quality score -> the definition its `quality.<name>` column was computed with
 SCORES_KEY = "quality_scores"
 #: the `basis.quality` of a selection is compared whole: None when a selection ranked by nothing
@@ -194,6 +197,24 @@ class TaskMeta:
         return dict(self._d.get("replay", {}))
 
     @property
+    def returns(self) -> dict[str, dict[str, Any]]:
+        """reward -> how its return columns were computed: {gamma, n, end, basis: {reward, rows}}."""
+        return {k: dict(v) for k, v in self._d.get(RETURNS_KEY, {}).items()}
+
+    def returns_stale_reason(self, reward: str) -> str | None:
+        """Why a reward's return columns no longer match the task (None: they do); they must exist."""
+        basis = self._d[RETURNS_KEY][reward].get("basis", {})
+        if basis.get("rows") != self.rows:
+            return "the task's episodes changed since they were computed (a file was converted)"
+        if basis.get("reward") != self._d["rewards"].get(reward):
+            return "the reward was relabelled since they were computed"
+        return None
+
+    def current_returns(self) -> list[str]:
+        """The rewards whose return columns are current (the steps columns readers may use)."""
+        return [r for r in self._d.get(RETURNS_KEY, {}) if self.returns_stale_reason(r) is None]
+
+    @property
     def obs(self) -> dict[str, Any]:
         """What `dtdata obs` extracted: {image_orientation, columns: {column: {mode, versions, renderer}}}."""
         return dict(self._d.get(OBS_KEY, {}))
@@ -285,6 +306,11 @@ class ManifestEdits:
         meta = self.meta(task)
         for reward in rewards:
             record[reward] = meta.reward_parameters(reward)
+
+    def record_returns(self, task: str, reward: str, parameters: Mapping[str, Any]) -> None:
+        """A reward's return columns were just computed with these parameters, from its current definition."""
+        basis = {"reward": self.meta(task).reward(reward), "rows": self.meta(task).rows}
+        self._tm(task).setdefault(RETURNS_KEY, {})[reward] = {**dict(parameters), "basis": basis}
 
     def record_quality_scores(self, task: str, definitions: Mapping[str, dict[str, Any]]) -> None:
         """The `quality.<name>` columns of these scores were just computed, with these definitions."""

@@ -127,6 +127,8 @@ class Store:
             fields.append(pa.field(S.reward_column(name), pa.float64()))
         if self.task(task)["rewards"]:
             fields.append(pa.field(S.SUCCESS, pa.bool_()))
+        for name in self.meta(task).current_returns():  # stale return columns are not offered to readers
+            fields += S.returns_fields(name)
         return pa.schema(fields)
 
     def files(self, task: str, sources: Sequence[str] | None = None) -> list[dict[str, Any]]:

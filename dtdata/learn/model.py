@@ -11,6 +11,13 @@ Token layouts:
   episode's start) and every step has the same tokens; the paper's final a_K token, never used for a
   prediction, is not built.
 
+Prompts (Prompt-DT, learn/prompts.py): with `prompt` = P > 0 the window's tokens are preceded by P prompt
+tokens, one per prompt step, Linear([s, a, R̂]) plus a learned prompt-position embedding. Departure from
+Prompt-DT, which embeds the prompt's R̂, s, a as separate tokens with the DT's own layout and timesteps: one
+token per step, in either layout, and its position in the prompt instead of its timestep. Window tokens
+attend to every real prompt token (the prompt comes first, so the causal mask allows it); actions are read
+at the window's state tokens only.
+
 Padding: real steps attend only to real steps at or before them (causal mask AND key mask), and each token
 may always attend to itself, so rows of padded queries are never empty (an all-masked SDPA row is NaN on some
 backends and versions).
@@ -30,6 +37,7 @@ from dtdata.learn.heads import HEADS
 
 TOKEN_LAYOUTS = ("stacked", "interleaved")
 INPUT_KEYS = ("states", "prev_actions", "rtg", "timesteps", "mask")  # Policy.forward's batch keys
+PROMPT_KEYS = ("prompt_states", "prompt_actions", "prompt_rtg", "prompt_mask")  # ... and a prompted one's
 SIZES = {
     "small": dict(d_model=200, d_ff=800, n_layer=3),
     "large": dict(d_model=512, d_ff=2048, n_layer=4),
@@ -54,6 +62,7 @@ class ModelConfig:
     use_timestep: bool = True
     head: str = "gmm"
     max_timestep: int = 1000  # steps >= this share the last timestep embedding
+    prompt: int = 0  # P, prompt steps before the window (Prompt-DT); 0: none
 
     def __post_init__(self) -> None:
         for name in (
@@ -69,6 +78,8 @@ class ModelConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if isinstance(self.prompt, bool) or not isinstance(self.prompt, int) or self.prompt < 0:
+            raise ValueError(f"prompt must be an integer >= 0, got {self.prompt!r}")
         if self.d_model % self.n_head:
             raise ValueError(f"n_head must divide d_model, got d_model={self.d_model}, n_head={self.n_head}")
         if not 0.0 <= self.dropout < 1.0:
@@ -81,6 +92,32 @@ class ModelConfig:
     @property
     def tokens_per_step(self) -> int:
         return 1 if self.tokens == "stacked" else 1 + int(self.use_rtg) + int(self.use_prev_action)
+
+    @property
+    def input_keys(self) -> tuple[str, ...]:
+        """The batch keys Policy.forward takes."""
+        return INPUT_KEYS + (PROMPT_KEYS if self.prompt else ())
+
+
+class PromptEmbedding(nn.Module):
+    """(prompt_states, prompt_actions, prompt_rtg, prompt_mask) -> tokens [B, P, C], one per prompt step."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.step = nn.Linear(cfg.state_dim + cfg.act_dim + 1, cfg.d_model)
+        self.position = nn.Embedding(cfg.prompt, cfg.d_model)
+
+    def forward(
+        self,
+        prompt_states: torch.Tensor,  # [B, P, S]
+        prompt_actions: torch.Tensor,  # [B, P, A]
+        prompt_rtg: torch.Tensor,  # [B, P, 1]
+        prompt_mask: torch.Tensor,  # [B, P] bool
+    ) -> torch.Tensor:
+        m = prompt_mask[..., None]  # [B, P, 1]
+        parts = [torch.where(m, x, 0.0) for x in (prompt_states, prompt_actions, prompt_rtg)]
+        x = self.step(torch.cat(parts, dim=-1))  # [B, P, C]
+        return x + self.position(torch.arange(x.shape[1], device=x.device))  # [B, P, C]
 
 
 class StepEmbedding(nn.Module):
@@ -203,6 +240,7 @@ class Policy(nn.Module):
         super().__init__()
         self.config = config
         self.embed = StepEmbedding(config)
+        self.prompt = PromptEmbedding(config) if config.prompt else None
         self.drop = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(config.d_model)
@@ -222,21 +260,33 @@ class Policy(nn.Module):
         rtg: torch.Tensor,  # [B, K, 1] scaled
         timesteps: torch.Tensor,  # [B, K] int64
         mask: torch.Tensor,  # [B, K] bool
+        prompt_states: torch.Tensor | None = None,  # [B, P, S] normalised
+        prompt_actions: torch.Tensor | None = None,  # [B, P, A]
+        prompt_rtg: torch.Tensor | None = None,  # [B, P, 1] scaled
+        prompt_mask: torch.Tensor | None = None,  # [B, P] bool
     ) -> torch.Tensor:
         """Head parameters for a_t at every step: [B, K, P]."""
         x, token_mask = self.embed(states, prev_actions, rtg, timesteps, mask)  # [B, T, C], [B, T]
-        attn_mask = attention_mask(token_mask)  # [B, 1, T, T] or None
+        n_prompt = 0
+        if self.prompt is not None:
+            if prompt_states is None or prompt_actions is None or prompt_rtg is None or prompt_mask is None:
+                raise ValueError(f"this policy takes a {self.config.prompt}-step prompt: give prompt_states, "
+                                 "prompt_actions, prompt_rtg and prompt_mask")
+            p = self.embed.ln(self.prompt(prompt_states, prompt_actions, prompt_rtg, prompt_mask))  # [B, P, C]
+            n_prompt = p.shape[1]
+            x, token_mask = torch.cat([p, x], dim=1), torch.cat([prompt_mask, token_mask], dim=1)
+        attn_mask = attention_mask(token_mask)  # [B, 1, P+T, P+T] or None
         x = self.drop(x)
         for block in self.blocks:
-            x = block(x, attn_mask)  # [B, T, C]
-        x = self.ln_f(x)
+            x = block(x, attn_mask)  # [B, P+T, C]
+        x = self.ln_f(x)[:, n_prompt:]  # [B, T, C], the window's tokens
         n = self.config.tokens_per_step
         h = x[:, n - 1 :: n]  # [B, K, C], the output at each step's state token (its last token)
         return self.head(h)  # [B, K, P]
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Mean head loss over real positions (NLL for gmm/gaussian, MSE for deterministic)."""
-        params = self(**{k: batch[k] for k in INPUT_KEYS})  # [B, K, P]
+        params = self(**{k: batch[k] for k in self.config.input_keys})  # [B, K, P]
         mask = batch["mask"]  # [B, K]
         target = torch.where(mask[..., None], batch["actions"], 0.0)  # [B, K, A], no garbage into the head
         per_step = torch.where(mask, self.head.loss(params, target), 0.0)  # [B, K]
@@ -250,12 +300,13 @@ class Policy(nn.Module):
         rtg: torch.Tensor,  # [B, K, 1]
         timesteps: torch.Tensor,  # [B, K]
         mask: torch.Tensor,  # [B, K]
+        **prompt: torch.Tensor,  # prompt_states, prompt_actions, prompt_rtg, prompt_mask of a prompted policy
     ) -> torch.Tensor:
         """Deterministic action for the last position of each window: [B, A] in [-1, 1]. Runs in eval mode."""
         was_training = self.training
         self.eval()
         try:
-            params = self(states, prev_actions, rtg, timesteps, mask)[:, -1]  # [B, P]
+            params = self(states, prev_actions, rtg, timesteps, mask, **prompt)[:, -1]  # [B, P]
             return self.head.act(params)
         finally:
             self.train(was_training)

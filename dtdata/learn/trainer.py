@@ -30,7 +30,9 @@ import torch
 
 from dtdata.io.atomic import atomic_path
 from dtdata.learn import distributed
+from dtdata.learn.mixing import MixedWindowSampler, WindowMix
 from dtdata.learn.model import ModelConfig, Policy
+from dtdata.learn.prompts import PromptedSampler, PromptSource
 from dtdata.learn.windows import EpisodeArrays, Normalizer, WindowSampler, episode_returns, make_dataloader
 
 log = logging.getLogger(__name__)
@@ -183,7 +185,7 @@ class _Curve:
 
 def _fit(
     policy: Policy,
-    sampler: WindowSampler,
+    sampler: WindowSampler | MixedWindowSampler | PromptedSampler,
     cfg: TrainConfig,
     device: torch.device,
     progress: Callable[[int, float], None] | None,
@@ -230,8 +232,18 @@ def train(
     rtg_scale: float,
     out_dir: Path,
     progress: Callable[[int, float], None] | None = None,
+    mix: WindowMix | None = None,
+    prompts: PromptSource | None = None,
 ) -> TrainResult:
-    """Train a Policy on windows of `data`; `progress(step, mean loss since last call)` every log_every steps."""
+    """Train a Policy on windows of `data`; `progress(step, mean loss since last call)` every log_every steps.
+
+    With `mix` (learn/mixing.py) the windows are drawn from its sources at its ratios; `data` is then its
+    `combined()` steps, which the normaliser and the target returns are computed over. A prompted model
+    (`model_config.prompt` > 0) needs `prompts` (learn/prompts.py): each window gets a prompt from its pool."""
+    if bool(model_config.prompt) != (prompts is not None):
+        raise ValueError(f"prompt {model_config.prompt}: a prompted model needs prompts, and only it takes them")
+    if prompts is not None and mix is not None:
+        raise ValueError("prompt and mix cannot be combined yet: give one")
     if data.states.shape[1] != model_config.state_dim or data.actions.shape[1] != model_config.act_dim:
         raise ValueError(
             f"data has state_dim {data.states.shape[1]}, act_dim {data.actions.shape[1]}; "
@@ -245,7 +257,11 @@ def train(
     target = target_return_stats(data)
     checkpoint_path, metrics_path = out_dir / CHECKPOINT_NAME, out_dir / METRICS_NAME
     with distributed.process_group(device) as world, _reproducible(cfg.seed, device):
-        sampler = WindowSampler(data, model_config.context, rtg_scale, normalizer, seed=cfg.seed + world.rank)
+        seed = cfg.seed + world.rank
+        sampler = WindowSampler(data, model_config.context, rtg_scale, normalizer, seed=seed) if mix is None \
+            else mix.sampler(model_config.context, rtg_scale, normalizer, seed)
+        if prompts is not None:
+            sampler = prompts.sampler(sampler, model_config.prompt, normalizer, rtg_scale, seed)
         policy = Policy(model_config).to(device)  # the same initial weights on every rank
         if world.distributed:
             torch.manual_seed(cfg.seed + world.rank)  # dropout masks differ by rank, like the windows

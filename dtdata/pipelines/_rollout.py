@@ -44,6 +44,8 @@ class RolloutSpec:
     target_return: float
     device: str = "cpu"
     obs_mode: str = "robomimic"  # the observation semantics of the training data (sim.env.OBS_MODES)
+    # a prompted policy's prompt per env seed (learn/prompts.py, prompt_for_seed): seed -> fields [1, P, ...]
+    prompts: dict[int, dict[str, np.ndarray]] | None = None
 
 
 @dataclass
@@ -112,6 +114,11 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> 
     while live.any():
         states = np.stack([_state_vector(o, spec.obs_keys) if o is not None else np.zeros(width) for o in obs])
         window = ctx.observe(states)  # [n, K, ...]: the windows of every env, built as in training
+        if spec.prompts is not None:
+            from dtdata.learn.prompts import attach
+
+            window = attach(window, {k: np.concatenate([spec.prompts[int(s)][k] for s in seeds])
+                                     for k in spec.prompts[int(seeds[0])]})
         idx = np.flatnonzero(live)
         chosen = act_each(policy, window, idx, spec.device)  # [len(idx), A]
         actions = np.zeros((n, cfg.act_dim), np.float32)
@@ -139,16 +146,38 @@ def act_each(policy: Any, window: Any, idx: np.ndarray, device: str = "cpu") -> 
     """
     import torch
 
-    from dtdata.learn.model import INPUT_KEYS
+    from dtdata.learn.model import INPUT_KEYS, PROMPT_KEYS
+    from dtdata.learn.prompts import PromptWindows
 
+    keys = INPUT_KEYS + (PROMPT_KEYS if isinstance(window, PromptWindows) else ())
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a kernel's split over threads may change its sums' order
+    act = _acting(policy)
     try:
-        rows = [policy.act(**{k: torch.from_numpy(getattr(window, k)[i : i + 1]).to(device) for k in INPUT_KEYS})
-                for i in idx]
+        rows = [act(**{k: torch.from_numpy(getattr(window, k)[i : i + 1]).to(device) for k in keys}) for i in idx]
     finally:
         torch.set_num_threads(threads)
     return torch.cat(rows).cpu().numpy() if rows else np.zeros((0, window.prev_actions.shape[-1]), np.float32)
+
+
+def _acting(policy: Any) -> Any:
+    """`policy.act`, for dtdata's own Policy in eval mode (as load_policy gives it) without the two walks over
+    every module that act() makes on each call (eval(), then train() back to the mode it found): the same
+    forward and head without autograd, so the same action bit for bit (tests/test_rollout_act.py), at about
+    three quarters of the time for a small DT on one core. Any other policy or actor acts through its own act.
+    """
+    import torch
+
+    from dtdata.learn.model import Policy
+
+    if not isinstance(policy, Policy) or policy.training or type(policy).act is not Policy.act:
+        return policy.act
+
+    def act(**inputs: Any) -> Any:
+        with torch.inference_mode():  # as act's no_grad, without autograd's version counters
+            return policy.head.act(policy(**inputs)[:, -1])  # Policy.act's body, in the mode it sets
+
+    return act
 
 
 def _state_vector(obs: dict[str, np.ndarray], keys: tuple[str, ...]) -> np.ndarray:

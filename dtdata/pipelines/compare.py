@@ -114,9 +114,9 @@ def seed_groups(records: list[tuple[Path, RunRecord, EvalRecord | None]]) -> lis
 
 def _learner_key(info: RunRecord, ev: EvalRecord) -> str:
     """What makes two runs the same learner under the same evaluation: the config but for NOT_THE_LEARNER,
-    and the evaluation's episodes (first seed, count, target, horizon)."""
+    and the evaluation's episodes (first seed, count, target, horizon, a prompted policy's prompt pool)."""
     config = {k: v for k, v in info.config.items() if k not in NOT_THE_LEARNER}
-    evaluation = {k: ev.raw.get(k) for k in ("seed", "episodes", "target_return_spec", "horizon")}
+    evaluation = {k: ev.raw.get(k) for k in ("seed", "episodes", "target_return_spec", "horizon", "prompt")}
     return json.dumps({"config": config, "eval": evaluation}, sort_keys=True, default=str)
 
 

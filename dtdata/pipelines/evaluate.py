@@ -24,7 +24,7 @@ import math
 import shutil
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,7 @@ class EvaluateConfig:
     engine: str = "local"  # where the chunks are played: local processes or Ray (dtdata.engines)
     address: str | None = None  # the Ray cluster, for engine "ray"
     obs_mode: str | None = None  # observation semantics fed to the policy; None: the training data's
+    prompt_from: str | None = None  # a prompted policy's prompt pool (pipelines/prompt_data); None: the run's own
 
     def __post_init__(self) -> None:
         from dtdata.engines import ENGINES
@@ -100,6 +101,7 @@ class EvaluateResult:
     obs_mode: str = "robomimic"  # the observation semantics the policy was fed
     obs_mode_from: str = "default"  # where it came from: "fidelity" (of the training sources), "config", "default"
     success_step_mean: float | None = None  # mean 1-based step of the first success, over the successful episodes
+    prompt: dict[str, Any] | None = None  # a prompted policy's prompt pool: k, from, store, task, episodes, steps
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -149,6 +151,15 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
         raise InputError("checkpoint is missing; train the run first", file=checkpoint)
     _, meta = load_policy(checkpoint)
     obs_mode, obs_mode_from = (config.obs_mode, "config") if config.obs_mode else training_obs_mode(run_info)
+    prompts, prompt_record = None, None
+    if meta.model_config.prompt:
+        from dtdata.pipelines.prompt_data import evaluation_prompts
+
+        seeds = [config.seed + i for i in range(config.episodes)]
+        prompts, prompt_record = evaluation_prompts(config.run_dir, run_info, config.prompt_from, meta.normalizer,
+                                                    meta.rtg_scale, meta.model_config.prompt, seeds)
+    elif config.prompt_from is not None:
+        raise ConfigError("--prompt-from: the run's policy takes no prompt (train it with --prompt K)")
     spec = RolloutSpec(
         checkpoint=str(checkpoint.resolve()),
         env_args=run_info.env_args,
@@ -159,6 +170,7 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
         target_return=resolve_target(config.target_return, meta.target_return),
         device=config.device,
         obs_mode=obs_mode,
+        prompts=prompts,
     )
     rollouts = _play(spec, config, progress)
     rollouts_path = None
@@ -169,6 +181,8 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
         if progress:
             progress("record rollouts", 1, 1)
     result = summarise(config, spec, rollouts, rollouts_path, time.perf_counter() - t0, obs_mode_from)
+    if prompt_record is not None:
+        result = replace(result, prompt=prompt_record)
     write_eval(config.run_dir, _eval_json(result, config, run_info))
     return result
 
@@ -243,6 +257,8 @@ def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: RunReco
     d.pop("run_dir")
     d.pop("eval_path")
     d["rollouts"] = ROLLOUTS_DIR if result.rollouts is not None else None
+    if d["prompt"] is None:  # an unprompted policy's eval.json reads as it always did
+        d.pop("prompt")
     return {
         "run": run_info.name,
         "model": run_info.model,

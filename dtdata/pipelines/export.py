@@ -1,5 +1,6 @@
 """`dtdata export --format robomimic`: a converted file written back as it was, every dataset and attribute.
-`--format lerobot`: chosen episodes as a LeRobot v3.0 dataset (pipelines/export_lerobot.py)."""
+`--format lerobot`: chosen episodes as a LeRobot v3.0 dataset (pipelines/export_lerobot.py).
+`--format minari`: chosen episodes as a Minari dataset (pipelines/export_minari.py)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from dtdata.io import robomimic as rm
 from dtdata.io.manifest import FileEntry
 from dtdata.io.store import Store, column_to_numpy, episode_runs
 
-FORMATS = ("robomimic", "lerobot")
+FORMATS = ("robomimic", "lerobot", "minari")
 
 
 @dataclass(frozen=True)
@@ -37,12 +38,19 @@ class ExportConfig:
     state_keys: tuple[str, ...] | None = None  # low-dim obs keys of observation.state; None: robomimic's defaults
     fps: int = 20
     task_text: str | None = None  # the episodes' task text; None: the env name
+    dataset_id: str | None = None  # --format minari only; None: dtdata/<task>/<reward>-v0
 
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
         lerobot_only = {"--select": self.select, "--where": self.where, "--reward": self.reward,
                         "--state-keys": self.state_keys, "--task-text": self.task_text}
+        if self.format == "minari":  # --select, --where and --reward choose episodes and rewards there too
+            lerobot_only = {"--state-keys": self.state_keys, "--task-text": self.task_text}
+            if self.where is not None and not self.where.strip():
+                raise ConfigError("--where is empty")
+        elif self.dataset_id is not None:
+            raise ConfigError("--dataset-id applies to --format minari only")
         given = [k for k, v in lerobot_only.items() if v is not None]
         if self.format != "lerobot" and given:
             raise ConfigError(f"{given[0]} applies to --format lerobot only")
@@ -84,7 +92,11 @@ def pick_file(store: Store, task: str | None, source: str | None, name: str | No
 
 
 def run(config: ExportConfig):
-    """An ExportResult (robomimic), or export_lerobot.LeRobotResult (lerobot)."""
+    """An ExportResult (robomimic), export_lerobot.LeRobotResult (lerobot) or export_minari.MinariResult."""
+    if config.format == "minari":
+        from dtdata.pipelines import export_minari
+
+        return export_minari.run(config)
     if config.format == "lerobot":
         from dtdata.pipelines import export_lerobot
 

@@ -84,9 +84,15 @@ def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainP
         with distributed.process_group(device) if not follower else contextlib.nullcontext():
             with stages.stage("load") as note:
                 data = _load(config, store, task, select, files)
+                mix = _mix(config, store, task, select, files)
+                prompts = _prompts(config, store, task, select, files, data)
                 note["detail"] = f"{data.arrays.n_episodes} episodes, {data.arrays.states.shape[0]} steps"
+                if mix is not None:
+                    note["detail"] += "; mixed " + ", ".join(f"{m['name']} {m['ratio']:g}" for m in mix[1])
+                if prompts is not None:
+                    note["detail"] += f"; prompts of {config.prompt} steps from {prompts.record['from']}"
             with stages.stage("train") as note:
-                trained, resolved = _learn_errors(lambda: _train(config, data, run_dir, progress))
+                trained, resolved = _learn_errors(lambda: _train(config, data, run_dir, progress, mix, prompts))
                 note["detail"] = f"{trained.steps} steps, loss {trained.final_loss:.4f}, {trained.device}"
     if follower:  # rank 0 writes the run folder and evaluates
         return TrainPipelineResult(run_dir, store.path, stages.done, data.summary(), {}, None, select)
@@ -150,9 +156,33 @@ def _load(config: TrainPipelineConfig, store: Store, task: str, select: str | No
           files: tuple[str, ...] | None) -> TrainingData:
     from dtdata.pipelines import training_data
 
-    spec = DataSpec(reward=config.reward, obs_keys=config.obs_keys, task=task, sources=config.sources,
+    return training_data.load(store, _spec(config, task, select, files))
+
+
+def _spec(config: TrainPipelineConfig, task: str, select: str | None, files: tuple[str, ...] | None) -> DataSpec:
+    return DataSpec(reward=config.reward, obs_keys=config.obs_keys, task=task, sources=config.sources,
                     select=select, source_files=files)
-    return training_data.load(store, spec)
+
+
+def _mix(config: TrainPipelineConfig, store: Store, task: str, select: str | None,
+         files: tuple[str, ...] | None) -> tuple[Any, list[dict[str, Any]]] | None:
+    """With --mix or --priority: the WindowMix to train on and what run.json records of its sources."""
+    if config.mix is None and config.priority is None:
+        return None
+    from dtdata.pipelines.mixing_data import window_mix
+
+    return window_mix(store, task, _spec(config, task, select, files), config.mix, config.priority, config.alpha)
+
+
+def _prompts(config: TrainPipelineConfig, store: Store, task: str, select: str | None,
+             files: tuple[str, ...] | None, data: TrainingData) -> Any:
+    """With --prompt K: the prompt pool (pipelines/prompt_data.PromptData)."""
+    if not config.prompt:
+        return None
+    from dtdata.pipelines.prompt_data import training_pool
+
+    return training_pool(store, task, _spec(config, task, select, files), config.prompt_from, config.prompt,
+                         int(data.arrays.states.shape[1]))
 
 
 def _learn_errors(fn: Callable[[], T]) -> T:
@@ -169,8 +199,8 @@ def _learn_errors(fn: Callable[[], T]) -> T:
         raise usage_error(exc) from None
 
 
-def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,
-           progress: Progress | None) -> tuple[Any, dict[str, Any]]:
+def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path, progress: Progress | None,
+           mix: tuple[Any, list[dict[str, Any]]] | None = None, prompts: Any = None) -> tuple[Any, dict[str, Any]]:
     import numpy as np
 
     from dtdata.learn.trainer import train
@@ -180,7 +210,7 @@ def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,
     # a previous run's evaluation would describe the old checkpoint
     (run_dir / EVAL_FILE).unlink(missing_ok=True)
     shutil.rmtree(run_dir / ROLLOUTS_DIR, ignore_errors=True)
-    arrays = data.arrays
+    arrays = data.arrays if mix is None else mix[0].combined()  # a mix normalises over all its steps
     model_config = config.model_config(int(arrays.states.shape[1]), int(arrays.actions.shape[1]))
     train_config = config.train_config(data_steps=int(arrays.states.shape[0]))
     scale = config.rtg_scale
@@ -195,13 +225,23 @@ def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path,
 
     if progress:
         progress("train", 0, steps, "")
-    result = train(model_config, train_config, arrays, scale, run_dir, progress=report)
+    source = None
+    if prompts is not None:
+        from dtdata.learn.prompts import PromptSource
+
+        source = PromptSource(prompts.arrays, prompts.ids, data.episode_ids)
+    result = train(model_config, train_config, arrays, scale, run_dir, progress=report,
+                   mix=None if mix is None else mix[0], prompts=source)
     from dtdata.learn import distributed
 
     if distributed.is_main():  # the checkpoint is rank 0's
         _annotate_checkpoint(result.checkpoint_path, data)
     distributed.barrier()
     resolved = {"model_config": asdict(model_config), "train_config": asdict(train_config), "rtg_scale": scale}
+    if mix is not None:
+        resolved["mix"] = {"sources": mix[1], "priority": config.priority, "alpha": config.alpha}
+    if prompts is not None:
+        resolved["prompt"] = prompts.record
     return result, resolved
 
 

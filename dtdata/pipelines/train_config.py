@@ -8,7 +8,7 @@ as one ConfigError naming the CLI option.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +55,12 @@ class TrainPipelineConfig:
     eval_horizon: int | None = None
     eval_seed: int = 0  # evaluation episode i is played with env seed eval_seed + i
     workers: int = 1
+    # batches mixed from several sources at fixed ratios (pipelines/mixing_data.py): ((name, ratio), ...)
+    mix: tuple[tuple[str, float], ...] | None = None
+    priority: str | None = None  # an episodes or steps column the windows are drawn by (PER, p^alpha)
+    alpha: float = 0.6  # the importance weights (beta) are not applied to a DT's or BC's loss
+    prompt: int = 0  # Prompt-DT: steps of a demonstration prepended to every window (0: none)
+    prompt_from: str | None = None  # where prompts come from (a --mix source name); None: the training data
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "inputs", tuple(Path(p) for p in self.inputs))
@@ -99,6 +105,20 @@ class TrainPipelineConfig:
             raise ConfigError(f"--eval-seed must be an integer >= 0, got {self.eval_seed!r}")
         if self.rtg_scale is not None and not self.rtg_scale > 0:
             raise ConfigError(f"rtg_scale must be > 0, got {self.rtg_scale}")
+        if self.mix is not None:
+            object.__setattr__(self, "mix", tuple((str(n), float(r)) for n, r in self.mix))
+            if abs(sum(r for _, r in self.mix) - 1.0) > 1e-6 or any(not r > 0 for _, r in self.mix):
+                raise ConfigError(f"--mix: ratios must be > 0 and sum to 1, got {self.mix}")
+        if not (math.isfinite(self.alpha) and self.alpha >= 0):
+            raise ConfigError(f"--alpha must be >= 0, got {self.alpha}")
+        if isinstance(self.prompt, bool) or not isinstance(self.prompt, int) or self.prompt < 0:
+            raise ConfigError(f"--prompt must be an integer >= 0, got {self.prompt!r}")
+        if self.prompt and self.model != "dt":
+            raise ConfigError(f"--prompt conditions a DT on a demonstration; --model {self.model} takes none")
+        if self.prompt_from is not None and not self.prompt:
+            raise ConfigError("--prompt-from needs --prompt K (the prompt's steps)")
+        if self.prompt and (self.mix is not None or self.priority is not None):
+            raise ConfigError("--prompt cannot be combined with --mix or --priority yet")
         self.model_config(state_dim=1, act_dim=1)
         self.train_config()
 
@@ -109,7 +129,8 @@ class TrainPipelineConfig:
             raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         try:
             options = ModelOptions(self.context, self.head, self.tokens, self.size, self.dropout, self.prev_action)
-            return build_model_config(self.model, state_dim, act_dim, options)
+            config = build_model_config(self.model, state_dim, act_dim, options)
+            return replace(config, prompt=self.prompt) if self.prompt else config
         except ValueError as exc:
             raise usage_error(exc) from None
 
@@ -137,14 +158,21 @@ class TrainPipelineConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d.update(inputs=[str(p) for p in self.inputs], out=str(self.out),
-                 store=None if self.store is None else str(self.store))
+                 store=None if self.store is None else str(self.store),
+                 mix=None if self.mix is None else [list(m) for m in self.mix])
+        if self.mix is None and self.priority is None:  # unmixed runs record what they always did (compare)
+            for key in ("mix", "priority", "alpha"):
+                d.pop(key)
+        if not self.prompt:
+            for key in ("prompt", "prompt_from"):
+                d.pop(key)
         return d
 
 
 #: learn-side option names (their ValueErrors start with one) -> the CLI option
 _OPTIONS = {"context": "context", "head": "head", "tokens": "tokens", "size": "size", "dropout": "dropout",
             "steps": "steps", "batch_size": "batch-size", "lr": "lr", "warmup_steps": "warmup-steps",
-            "device": "device"}
+            "device": "device", "prompt": "prompt"}
 
 
 def usage_error(exc: ValueError) -> ConfigError:

@@ -49,6 +49,32 @@ def percentile_column(name: str) -> str:
     return PERCENTILE_PREFIX + name.replace("-", "_")
 
 
+def discounted_column(name: str) -> str:
+    """`semi-sparse` -> `discounted.semi_sparse`: the discounted return-to-go G_t (`dtdata returns`)."""
+    return "discounted." + name.replace("-", "_")
+
+
+def nstep_column(name: str) -> str:
+    """The n-step return R^(n)_t of a reward."""
+    return "nstep." + name.replace("-", "_")
+
+
+def bootstrap_column(name: str) -> str:
+    """The step t+n an n-step return bootstraps from (-1 where the episode ends first)."""
+    return "nstep_bootstrap." + name.replace("-", "_")
+
+
+def discount_column(name: str) -> str:
+    """The discount of the bootstrap, γ^n (0 where the episode ends first)."""
+    return "nstep_discount." + name.replace("-", "_")
+
+
+def returns_fields(name: str) -> list[pa.Field]:
+    """The steps columns `dtdata returns` writes for one reward, with their types."""
+    return [pa.field(discounted_column(name), pa.float64()), pa.field(nstep_column(name), pa.float64()),
+            pa.field(bootstrap_column(name), pa.int32()), pa.field(discount_column(name), pa.float64())]
+
+
 RETURN_PREFIX = "return."
 PERCENTILE_PREFIX = "percentile."
 SCORE_PREFIX = "quality."  # per-episode quality scores (dtdata.scores)
