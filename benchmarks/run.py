@@ -169,6 +169,14 @@ def _targets(results: dict[str, Any]) -> str:
                 ("obs two 84x84 cameras, 2 workers vs 1", image, "scaling_2_vs_1", 1.7)):
             lines.append(f"| {name} | {w[key]:.2f}x | {w[key + '_of_best']:.2f}x | {target:g}x | "
                          f"{'met' if w[key] >= target else 'missed'} |")
+    if "eval" in results:
+        loop, w = results["eval"]["loop"], results["eval"]["workers"]
+        for name, ratio_, best, target in (
+                ("evaluate's rollout loop vs its floor (env.step, same envs and seeds), 1 core",
+                 loop["ratio_to_floor"], loop["ratio_to_floor_of_best"], 0.85),
+                ("evaluate, 2 workers vs 1", w["scaling_2_vs_1"], w["scaling_2_vs_1_of_best"], 1.8)):
+            lines.append(f"| {name} | {ratio_:.2f}x | {best:.2f}x | {target:g}x | "
+                         f"{'met' if ratio_ >= target else 'missed'} |")
     pct = sampler["sampler_pct_of_train_step"]
     lines.append(f"| sampler share of a training step | {pct:.2f}% | | < 5% | {'met' if pct < 5 else 'missed'} |")
     if "inspect" in results:
@@ -180,7 +188,7 @@ def _targets(results: dict[str, Any]) -> str:
 
 
 SECTIONS = ("relabel", "relabel_small", "relabel_large", "convert", "images", "obs", "sampler", "train", "inspect",
-            "inspect_images", "engines")
+            "inspect_images", "engines", "eval")
 
 
 def main() -> None:
@@ -317,9 +325,15 @@ def _sections(args: argparse.Namespace) -> dict[str, Any]:
         size = dict(episodes=4, length=20, frames="synthetic", reference_episodes=2) if tiny else {}
         return bench_inspect_images(work / "inspect_images", repeats=n, **size)
 
+    def eval_() -> dict[str, Any]:
+        from benchmarks.bench_eval import bench_eval
+
+        size = dict(episodes=2, horizon=10, worker_episodes=2) if tiny else {}
+        return bench_eval(work / "eval", repeats=n, **size)
+
     return {"relabel": relabel, "relabel_small": relabel_small, "relabel_large": relabel_large, "convert": convert,
             "images": images, "obs": obs, "sampler": sampler, "train": train, "inspect": inspect,
-            "inspect_images": inspect_images, "engines": engines}
+            "inspect_images": inspect_images, "engines": engines, "eval": eval_}
 
 
 def _engines_section(r: dict[str, Any]) -> str:
@@ -344,7 +358,7 @@ def _engines_section(r: dict[str, Any]) -> str:
         "",
         _table(d),
         "",
-        "The per-episode cost model docs/scale.md extrapolates from (once per task): each episode's replay timed "
+        "The per-episode cost model docs/guide/scale-estimate.md extrapolates from (once per task): each episode's replay timed "
         "inside one in-process relabel (1 worker) and fitted as seconds = fixed + per_state * length; the first "
         "episode is left out of the fit and reported apart (`first_episode_s`), and so is the env build before it "
         "(`env_build_s`); `io_and_commit_s_per_episode` is the rest of the run: store reads, rewards, writes, "
@@ -463,6 +477,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         sections += ["", _inspect_images_section(results["inspect_images"])]
     if "engines" in results:
         sections += ["", _engines_section(results["engines"])]
+    if "eval" in results:
+        from benchmarks.bench_eval import section as eval_section
+
+        sections += ["", eval_section(results["eval"])]
     out.write_text("\n".join(sections) + "\n")
 
 

@@ -227,9 +227,31 @@ def reset(env: Any) -> dict[str, Any]:
     (reset builds the model and the simulation anew either way).
     """
     if env.hard_reset and not env.deterministic_reset:
-        env._destroy_sim()
+        free_sim(env)
     with lean_model_builds():
         return env.reset()
+
+
+def free_sim(env: Any) -> None:
+    """env._destroy_sim() without the full garbage collection robosuite's MjSim.free() runs each time (~0.3-0.5 s
+    once torch is imported: twice per evaluated episode). Nothing holds a simulation dtdata builds in a
+    reference cycle, so dropping it frees its model and data at once (tests/sim/test_env.py); one with
+    an offscreen render context (which may) goes robosuite's way."""
+    sim = env.sim
+    if sim is None:
+        return
+    if getattr(sim, "_render_context_offscreen", None) is not None:
+        env._destroy_sim()
+        return
+    for name in ("_render_context_offscreen", "data", "model"):  # what MjSim.free() drops
+        sim.__dict__.pop(name, None)
+    env.sim = None
+
+
+def close(env: Any) -> None:
+    """env.close() (viewer, then simulation), the simulation freed by `free_sim`."""
+    env._destroy_viewer()
+    free_sim(env)
 
 
 def hard_reset(env: Any) -> None:
@@ -308,7 +330,7 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
     key = hashlib.sha256(processed.encode()).hexdigest()
     model = _model_cache.get(key) if cache else None
     if not cache:
-        env.close()  # the env's current model goes before the new one is compiled: one model at the peak
+        close(env)  # the env's current model goes before the new one is compiled: one model at the peak
     if model is None:
         try:
             model = mujoco.MjModel.from_xml_string(processed)
@@ -323,7 +345,7 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
     # robosuite's reset_from_xml_string, with the compiled model in place of its compile step. The copy keeps
     # a cached model clean of anything the env writes into its model (site colours, ...); an uncached one is
     # the env's alone (no second copy of its meshes and textures at the peak).
-    env.close()
+    close(env)
     env.deterministic_reset = True
     env.sim = MjSim(copy.copy(model) if cache else model)
     env.sim.forward()

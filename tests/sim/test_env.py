@@ -198,3 +198,25 @@ def test_edit_model_xml_rewrites_asset_paths(lift_env):
 def test_render_frame_needs_a_renderer(lift_env):
     with pytest.raises(SimulationError, match="without a renderer"):
         E.render_frame(lift_env)
+
+
+def test_a_simulation_dtdata_drops_is_freed_without_a_garbage_collection():
+    """sim.env.free_sim skips robosuite's gc.collect(): that is only right while nothing holds a model or its
+    data in a reference cycle (hard reset, an uncached and a cached recorded-model load)."""
+    import gc
+    import weakref
+
+    env = E.make_env(E.default_env_args("lift", reward_shaping=True), seed=0)
+    seen = []
+    gc.disable()
+    try:
+        for load in (lambda: E.reset(env), lambda: E.restore_model(env, env.sim.model.get_xml(), cache=False),
+                     lambda: E.restore_model(env, env.sim.model.get_xml())):
+            sim = env.sim
+            refs = [weakref.ref(sim), weakref.ref(sim.model), weakref.ref(sim.data)]
+            del sim
+            load()
+            seen.append([r() is None for r in refs])
+    finally:
+        gc.enable()
+    assert seen == [[True] * 3] * 3
