@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 ORACLE  := $(VENV)/.oracle
 DEMO    ?= demo-out
 
-.PHONY: install test demo lint bench clean check-lerobot reproduce mutate
+.PHONY: install test demo lint bench clean check-lerobot check-minari check-viewer reproduce mutate docs
 
 install: $(STAMP)
 
@@ -38,15 +38,24 @@ mutate: install
 	$(BIN)/mutmut run --max-children 2
 	$(BIN)/python scripts/mutation_report.py
 
+# The documentation site (mkdocs, material theme) in strict mode: a broken link, a missing page or a warning fails
+# it. The CLI reference is generated from the CLI's own --help (docs/hooks.py); the guide's tested blocks run in
+# tests/test_docs.py.
+docs: install
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[docs]'
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
+
 lint: install
 	$(BIN)/ruff check dtdata tests benchmarks
 
 demo: install
 	DEMO=$(DEMO) bash scripts/demo.sh
 
-# The seed's result table on generated Lift-All and Can-All -> RESULTS.md (about 90 minutes on 2 cores).
+# The seed's result table on generated Lift-All and Can-All -> RESULTS.md (hours on 2 cores: RESULTS.md says how
+# many; resumable, finished runs kept in results/). QUICK=1: one seed, 20 episodes, a quarter of the budget.
 reproduce: install
-	$(BIN)/python scripts/reproduce.py
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[results]'
+	$(BIN)/python scripts/reproduce.py $(if $(QUICK),--quick)
 
 bench: install $(ORACLE)
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,bench]'
@@ -70,5 +79,30 @@ $(LRSTAMP): scripts/lerobot-requirements.txt
 check-lerobot: install $(LRSTAMP)
 	CHECK=$(CHECK) DT=$(BIN)/dtdata PY=$(BIN)/python LRPY=$(LRVENV)/bin/python bash scripts/check_lerobot.sh
 
+# Minari's own loader, sampling and filtering, and d3rlpy's offline training (IQL, CQL) on Minari exports of a
+# generated store and of an image store, from a venv of its own (Minari 0.5.4 needs numpy>=2, dtdata numpy<2).
+MVENV   := .venv-minari
+MSTAMP  := $(MVENV)/.installed
+MCHECK  ?= check-minari-out
+
+$(MSTAMP): scripts/minari-requirements.txt
+	test -x $(MVENV)/bin/python || $(PY) -m venv $(MVENV)
+	$(MVENV)/bin/python -m pip install --quiet torch==2.13.0
+	$(MVENV)/bin/python -m pip install --quiet -r scripts/minari-requirements.txt
+	touch $(MSTAMP)
+
+check-minari: install $(MSTAMP)
+	CHECK=$(MCHECK) DT=$(BIN)/dtdata PY=$(BIN)/python MPY=$(MVENV)/bin/python bash scripts/check_minari.sh
+
+# The web viewer in a real browser: `dtdata inspect STORE --serve` in Debian's Chromium under Xvfb, judged on
+# screenshots by their share of drawn and coloured pixels (a blank, error or welcome-only page fails). Installs
+# chromium and xvfb with apt-get where they are missing.
+VCHECK  ?= check-viewer-out
+
+check-viewer: install
+	command -v chromium >/dev/null && command -v Xvfb >/dev/null || \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium xvfb)
+	CHECK=$(VCHECK) DT=$(BIN)/dtdata PY=$(BIN)/python bash scripts/check_viewer.sh
+
 clean:
-	rm -rf $(DEMO) $(CHECK) reproduce-out .pytest_cache
+	rm -rf $(DEMO) $(CHECK) $(MCHECK) $(VCHECK) reproduce-out .pytest_cache

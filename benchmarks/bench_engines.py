@@ -1,5 +1,5 @@
 """Relabel on Ray against the local process pool, on the same store and machine, and the per-episode replay cost
-that docs/scale.md extrapolates from.
+that docs/guide/scale-estimate.md extrapolates from.
 
 - engines: the same generated Lift store (PH, MH, MG files) relabelled end to end by `dtdata relabel` with the
   local pool and with Ray, both 2 workers, alternating for `repeats` rounds (benchmarks.timing.alternate);

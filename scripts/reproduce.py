@@ -64,13 +64,17 @@ ROWS: tuple[Row, ...] = (
     Row("pbc40", "%BC 40% (by steps)", ("--model", "bc", "--top", "40%", "--by", "steps")),
     Row("dt1", "DT-1 (GMM)", _dt(1), {"lift": (85, 397)}),
     Row("dt3", "DT-3 (GMM)", _dt(3), {"lift": (92, 428), "can": (65, 292)}),
-    Row("dt10", "DT-10 (GMM)", _dt(10), {"lift": (92, 433), "can": (57, 262)}),
     Row("dt20", "DT-20 (GMM)", _dt(20), {"lift": (94, 421), "can": (61, 278)}),
     Row("dt20-gaussian", "DT-20 Gaussian", _dt(20, "--head", "gaussian"), {"lift": (81, 386)}),
-    Row("dt20-det", "DT-20 deterministic", _dt(20, "--head", "deterministic")),
     Row("dt3-prev", "DT-3 with the previous action (the seed's layout)", _dt(3, "--prev-action"),
         {"lift": (92, 428), "can": (65, 292)}),
     Row("dt1-ph", "DT-1 on PH only", _dt(1, "--sources", "ph"), {"lift": (100, 463)}),
+)
+#: rows no finding of the seed's rests on (DT-10 and a deterministic head): only with --extras, to keep the table
+#: within its time
+EXTRAS: tuple[Row, ...] = (
+    Row("dt10", "DT-10 (GMM)", _dt(10), {"lift": (92, 433), "can": (57, 262)}),
+    Row("dt20-det", "DT-20 deterministic", _dt(20, "--head", "deterministic")),
 )
 #: %BC-25% ranked by each reward's return (the semi-sparse one is row pbc25); only with --rankings
 RANKINGS: tuple[Row, ...] = (
@@ -274,11 +278,13 @@ def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict
     store = prepare_store(run, task, sizes, work, args.workers)
     common = [*budget_args(args), "--eval-episodes", str(args.episodes), "--eval-seed", str(args.eval_seed),
               "--workers", str(args.workers)]
-    wanted = [r for r in ROWS + (RANKINGS if args.rankings else ()) if not args.rows or r.key in args.rows]
+    optional = (EXTRAS if args.extras else ()) + (RANKINGS if args.rankings else ())
+    wanted = [r for r in ROWS + EXTRAS + RANKINGS if r in ROWS + optional or r.key in args.rows]
+    wanted = [r for r in wanted if not args.rows or r.key in args.rows]
     trained = {r.key: train_row(run, task, r, store, work / "runs", common, args.seeds)
                for r in sorted(wanted, key=lambda r: RUN_ORDER.index(r.key))}
     rows = [trained[r.key] for r in wanted if trained[r.key] is not None]  # in the table's order
-    table = [r for r in rows if r["key"] in {x.key for x in ROWS}]
+    table = [r for r in rows if r["key"] in {x.key for x in ROWS + EXTRAS}]
     ranking = [r for r in rows if r["key"] in {"pbc25", *(x.key for x in RANKINGS)}]
     dts = [r for r in table if r["model"] == "dt" and r["data"] != "ph"]
     best = max(dts, key=lambda r: (r["success_mean"], r["return_mean"]), default=None)
@@ -307,6 +313,7 @@ def main() -> None:
     parser.add_argument("--tasks", default="lift,can")
     parser.add_argument("--rows", default="", help="only these row keys, comma-separated (default: all)")
     parser.add_argument("--rankings", action="store_true", help="also %%BC-25%% ranked by dense and sparse return")
+    parser.add_argument("--extras", action="store_true", help="also DT-10 and DT-20 with a deterministic head")
     parser.add_argument("--seeds", default=",".join(map(str, SEEDS)), help="training seeds of every row")
     parser.add_argument("--targets", default=",".join(TARGETS), help="target returns of the conditioning check")
     parser.add_argument("--epochs", type=float, default=BUDGET, help="training length: epochs of the row's data")
@@ -329,9 +336,9 @@ def main() -> None:
     args.rows = {r for r in args.rows.split(",") if r}
     args.targets = [t for t in args.targets.split(",") if t]
     args.seeds = tuple(int(s) for s in args.seeds.split(",") if s)
-    unknown = args.rows - {r.key for r in ROWS + RANKINGS}
+    unknown = args.rows - {r.key for r in ROWS + EXTRAS + RANKINGS}
     if unknown:
-        parser.error(f"unknown rows {sorted(unknown)}; rows are {[r.key for r in ROWS + RANKINGS]}")
+        parser.error(f"unknown rows {sorted(unknown)}; rows are {[r.key for r in ROWS + EXTRAS + RANKINGS]}")
     if args.quick:
         args.seeds, args.episodes = args.seeds[:1], min(args.episodes, 20)
         args.epochs, args.min_steps, args.max_steps = args.epochs / 4, args.min_steps // 4, args.max_steps // 4

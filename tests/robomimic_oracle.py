@@ -7,12 +7,14 @@ used one would not pass silently.
 
     python -m tests.robomimic_oracle SCRIPT [ARGS...]      SCRIPT: dataset_states_to_obs, get_dataset_info,
                                                             conversion/convert_robosuite
+    python -m tests.robomimic_oracle --batch JOBS.json     several runs, [[SCRIPT, ARGS...], ...], one import
 """
 
 from __future__ import annotations
 
 import importlib.abc
 import importlib.machinery
+import json
 import runpy
 import sys
 import types
@@ -82,11 +84,21 @@ def script_path(name: str) -> Path:
     return path
 
 
+def run_script(argv: list[str]) -> None:
+    path = script_path(argv[0])
+    saved = sys.argv
+    sys.argv = [str(path), *argv[1:]]
+    try:
+        runpy.run_path(str(path), run_name="__main__")
+    finally:
+        sys.argv = saved
+
+
 def main(argv: list[str]) -> None:
     install_stubs()
-    path = script_path(argv[0])
-    sys.argv = [str(path), *argv[1:]]
-    runpy.run_path(str(path), run_name="__main__")
+    jobs = json.loads(Path(argv[1]).read_text()) if argv[0] == "--batch" else [argv]
+    for job in jobs:  # robosuite and robomimic imported once for all of them
+        run_script(job)
 
 
 if __name__ == "__main__":

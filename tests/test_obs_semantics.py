@@ -28,14 +28,17 @@ ROOT = Path(__file__).resolve().parents[1]
 DONE_MODE = {"ph": 2, "mh": 2, "mg": 0, "mg_dense": 0}  # robomimic's choice per tier
 
 
-def robomimic_extract(src: Path, out_name: str, done_mode: int, *, shaped: bool = False) -> Path:
-    """robomimic's dataset_states_to_obs.py on `src`; the output lands beside it."""
-    cmd = [sys.executable, "-m", "tests.robomimic_oracle", "dataset_states_to_obs", "--dataset", str(src),
-           "--output_name", out_name, "--done_mode", str(done_mode)] + (["--shaped"] if shaped else [])
+def robomimic_extract_all(jobs: list[tuple[Path, str, int, bool]], work: Path) -> list[Path]:
+    """robomimic's dataset_states_to_obs.py on each (src, out_name, done_mode, shaped), in one process (robosuite
+    and robomimic imported once); each output lands beside its src."""
+    argvs = [["dataset_states_to_obs", "--dataset", str(src), "--output_name", out_name, "--done_mode", str(mode)]
+             + (["--shaped"] if shaped else []) for src, out_name, mode, shaped in jobs]
+    (work / "jobs.json").write_text(json.dumps(argvs))
+    cmd = [sys.executable, "-m", "tests.robomimic_oracle", "--batch", str(work / "jobs.json")]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    return src.parent / out_name
+    return [src.parent / out_name for src, out_name, _, _ in jobs]
 
 
 @pytest.fixture(scope="module")
@@ -49,14 +52,15 @@ def can_generated(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def oracle_pairs(generated, can_generated, tmp_path_factory) -> dict[tuple[str, str], tuple[Path, Path]]:
     """(task, kind) -> (generated file, robomimic's extraction of its states), in a folder of their own."""
-    pairs = {}
+    keys, jobs = [], []
     for task, files in (("lift", generated), ("can", can_generated)):
         out = tmp_path_factory.mktemp(f"oracle_{task}")
         for kind, path in files.items():
             ours = Path(shutil.copy(path, out / path.name))
-            pairs[task, kind] = ours, robomimic_extract(ours, f"rm_{kind}.hdf5", DONE_MODE[kind],
-                                                        shaped=kind == "mg_dense")
-    return pairs
+            keys.append((task, kind, ours))
+            jobs.append((ours, f"rm_{kind}.hdf5", DONE_MODE[kind], kind == "mg_dense"))
+    theirs = robomimic_extract_all(jobs, tmp_path_factory.mktemp("oracle_jobs"))
+    return {(task, kind): (ours, rm) for (task, kind, ours), rm in zip(keys, theirs, strict=True)}
 
 
 def _attrs(obj: h5py.HLObject) -> dict:
