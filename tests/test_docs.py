@@ -36,3 +36,16 @@ def test_docs_commands_run(name, block, tmp_path):
     assert done.returncode == 0, f"{name} failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}"
     written = re.findall(r"--(?:out|save) (\S+)", block)
     assert [w for w in written if not (tmp_path / w).exists()] == []  # what the block says it writes is there
+
+
+def test_readme_command_table_names_every_command_once():
+    """README's table of commands lists every verb the CLI registers, and only those (a new verb without a line,
+    or a line for a verb that is gone, fails)."""
+    import typer.main
+
+    from dtdata.cli import app
+
+    readme = (DOCS.parent / "README.md").read_text()
+    table = [line for line in readme.splitlines() if line.startswith("| `dtdata ")]
+    named = [v for line in table for v in re.findall(r"`dtdata (\w+)", line.split(" | ")[0])]
+    assert sorted(named) == sorted(typer.main.get_command(app).commands)

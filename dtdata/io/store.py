@@ -173,8 +173,6 @@ class Store:
         Any column may be named, heavy ones too: they are read from the frames parts and put beside the
         light columns row for row.
         """
-        import pyarrow.dataset as ds
-
         schema = self.steps_schema(task)
         missing = [c for c in columns if c not in schema.names]
         if missing:
@@ -186,10 +184,17 @@ class Store:
         if any(set(cols) & set(frames_columns(e)) for e in entries):
             tables = [t for e in entries for t in self.iter_file_steps(e, cols[2:], episodes=episodes)]
             return pa.concat_tables(tables) if tables else schema.empty_table().select(cols)
-        paths = [str(self.resolve(e["part"])) for e in entries]
-        dataset = ds.dataset(paths, schema=schema, format="parquet")
-        filt = pc.field(S.EPISODE).isin(pa.array(np.asarray(episodes, dtype=np.int64))) if episodes is not None else None
-        return dataset.to_table(columns=cols, filter=filt)
+        target = pa.schema([schema.field(c) for c in cols])
+        wanted = None if episodes is None else np.unique(np.asarray(episodes, dtype=np.int64))
+        tables = []
+        # One ParquetFile a part, not a pyarrow dataset over all of them: pyarrow 25's multi-file dataset scan
+        # leaves threads that abort the interpreter at exit ("terminate called without an active exception",
+        # about one process in three; tests/test_store_exit.py).
+        for entry in entries:
+            table = _read_part(self.resolve(entry["part"]), cols, wanted)
+            if table is not None:
+                tables.append(_conform(table, target))
+        return pa.concat_tables(tables) if tables else target.empty_table()
 
     def part_columns(self, part: str | Path) -> list[str]:
         """The columns a steps part holds (its Parquet schema's names)."""
@@ -453,3 +458,33 @@ def episode_runs(ids: np.ndarray) -> list[tuple[int, int]]:
     cuts = (np.flatnonzero(np.diff(ids)) + 1).tolist()
     return list(zip([0, *cuts], [*cuts, len(ids)], strict=True))
 
+
+def _read_part(path: Path, columns: Sequence[str], episodes: np.ndarray | None) -> pa.Table | None:
+    """A steps part's `columns` (those it holds), only the rows of `episodes` (sorted ids; None: all): the row
+    groups whose episode statistics cannot hold one are not read. None when nothing is left."""
+    pf = pq.ParquetFile(path)
+    have = set(pf.schema_arrow.names)
+    groups = list(range(pf.num_row_groups))
+    if episodes is not None:
+        index = pf.schema_arrow.get_field_index(S.EPISODE)
+        groups = [g for g in groups if _may_hold(pf.metadata.row_group(g).column(index).statistics, episodes)]
+    if not groups:
+        return None
+    table = pf.read_row_groups(groups, columns=[c for c in columns if c in have])
+    if episodes is not None:
+        table = table.filter(pc.is_in(table[S.EPISODE], value_set=pa.array(episodes)))
+    return table if table.num_rows else None
+
+
+def _may_hold(stats: Any, episodes: np.ndarray) -> bool:
+    """Whether a row group with these episode statistics may hold one of `episodes` (sorted)."""
+    if stats is None or not stats.has_min_max:
+        return True
+    i = int(np.searchsorted(episodes, stats.min, side="left"))
+    return i < len(episodes) and episodes[i] <= stats.max
+
+
+def _conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
+    """`table` as `schema`: its columns in the schema's order and types, a column it lacks as nulls."""
+    arrays = [table[f.name] if f.name in table.column_names else pa.nulls(table.num_rows, f.type) for f in schema]
+    return pa.Table.from_arrays(arrays, schema=schema) if table.schema != schema else table
