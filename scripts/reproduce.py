@@ -240,7 +240,7 @@ def train_row(run: Runner, task: str, row: Row, store: Path, runs: Path, common:
 
 
 def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episodes: int, workers: int,
-                 targets: list[str]) -> list[dict[str, Any]]:
+                 targets: list[str], horizon: int | None = None) -> list[dict[str, Any]]:
     """The best DT's success and achieved return at several target returns (its first seed's run), on
     episodes it was not picked on."""
     out = []
@@ -248,7 +248,8 @@ def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episo
     for target in targets:
         copy = runs / f"{best['key']}@{target}"
         command = ["evaluate", str(copy), "--target-return", target, "--episodes", str(episodes),
-                   "--seed", str(CONDITIONING_SEED), "--workers", str(workers), "--no-record"]
+                   "--seed", str(CONDITIONING_SEED), "--workers", str(workers), "--no-record",
+                   *(["--eval-horizon", str(horizon)] if horizon else [])]
         what = f"{task}: {best['key']} at target {target}"
         saved = _done(run, copy, command, "eval.json")
         if saved is None:
@@ -277,7 +278,7 @@ def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict
     start = len(run.timings)
     store = prepare_store(run, task, sizes, work, args.workers)
     common = [*budget_args(args), "--eval-episodes", str(args.episodes), "--eval-seed", str(args.eval_seed),
-              "--workers", str(args.workers)]
+              "--workers", str(args.workers), *(["--eval-horizon", str(args.horizon)] if args.horizon else [])]
     optional = (EXTRAS if args.extras else ()) + (RANKINGS if args.rankings else ())
     wanted = [r for r in ROWS + EXTRAS + RANKINGS if r in ROWS + optional or r.key in args.rows]
     wanted = [r for r in wanted if not args.rows or r.key in args.rows]
@@ -288,7 +289,8 @@ def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict
     ranking = [r for r in rows if r["key"] in {"pbc25", *(x.key for x in RANKINGS)}]
     dts = [r for r in table if r["model"] == "dt" and r["data"] != "ph"]
     best = max(dts, key=lambda r: (r["success_mean"], r["return_mean"]), default=None)
-    cond = conditioning(run, task, best, work / "runs", args.episodes, args.workers, args.targets) if best else []
+    cond = conditioning(run, task, best, work / "runs", args.episodes, args.workers, args.targets,
+                        args.horizon) if best else []
     seconds = sum(s for _, s in run.timings[start:])
     missing = [r.label for r in wanted if trained[r.key] is None or len(trained[r.key]["seeds"]) < len(args.seeds)]
     return {"task": task, "sizes": sizes, "rows": table, "ranking": ranking, "best_dt": best and best["key"],
@@ -322,10 +324,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="a fixed number of gradient steps instead")
     parser.add_argument("--episodes", type=int, default=50, help="seeded evaluation episodes per run")
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--horizon", type=int, default=None,
+                        help="steps per evaluation episode (default: the sources', as dtdata evaluate)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quick", action="store_true",
                         help="1 seed, 20 episodes, a quarter of the training budget: a first look in under an hour")
-    parser.add_argument("--tiny", action="store_true", help="tiny data, 20 steps, 2 episodes: checks that it runs")
+    parser.add_argument("--tiny", action="store_true", help="tiny data, 20 steps, 2 episodes of 60 steps: checks that it runs")
     parser.add_argument("--records", type=Path, default=None,
                         help="where each finished run's records are kept and taken from (default results/ for the "
                              "whole table; none with --quick or --tiny)")
@@ -344,6 +348,7 @@ def main() -> None:
         args.epochs, args.min_steps, args.max_steps = args.epochs / 4, args.min_steps // 4, args.max_steps // 4
     if args.tiny:
         args.steps, args.episodes, args.seeds = min(args.steps or 20, 20), min(args.episodes, 2), args.seeds[:2]
+        args.horizon = min(args.horizon or 60, 60)  # an untrained policy fails: every episode runs to the horizon
     args.results = args.results or (args.out / "RESULTS.md" if args.quick or args.tiny else Path("RESULTS.md"))
     sizes = TINY if args.tiny else FULL
     tasks = [t for t in args.tasks.split(",") if t]
@@ -357,7 +362,7 @@ def main() -> None:
     commit, t0 = _commit(), time.perf_counter()
     results = [reproduce_task(run, t, args, sizes[t]) for t in tasks]
     meta = {"commit": commit, "sitting_seconds": time.perf_counter() - t0,
-            "seconds": sum(s for _, s in run.timings), "cpu_seconds": run.cpu, "budget": budget_args(args), "episodes": args.episodes,
+            "seconds": sum(s for _, s in run.timings), "cpu_seconds": run.cpu, "budget": budget_args(args), "episodes": args.episodes, "horizon": args.horizon,
             "eval_seed": args.eval_seed, "seeds": list(args.seeds), "workers": args.workers, "cores": os.cpu_count(),
             "tiny": args.tiny, "quick": args.quick, "timings": run.timings, "conditioning_seed": CONDITIONING_SEED}
     (args.out / "results.json").write_text(json.dumps({"meta": meta, "tasks": results}, indent=1))

@@ -127,7 +127,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
              + (" (**QUICK: one seed, a quarter of the budget: a first look, not the table**)" if meta.get("quick") else ""),
              f"- each row: `dtdata train STORE {' '.join(meta['budget'])} --seed S` plus the row's options, for "
              f"training seeds S = {seeds}; each run evaluated on the same {meta['episodes']} episodes, env seeds "
-             f"{first}–{last}, used for nothing but this table.",
+             f"{first}–{last}"
+             + (f" of {meta['horizon']} steps" if meta.get("horizon") else "") + ", used for nothing but this table.",
              "- success per seed, their mean, and a 95% interval over training seeds and episodes (hierarchical "
              "bootstrap: seeds resampled, then each drawn seed's episodes; dtdata.stats); returns are semi-sparse "
              "(r_t + d_t·max(H − t, 0)), as the seed's.",

@@ -40,7 +40,7 @@ def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     assert all(c["episodes"] == 1 for c in stats)
     log = (out / "commands.log").read_text()
     assert log.count("$ dtdata train ") == 2 and "--seed 0" in log and "--seed 1" in log
-    assert "--eval-seed 100000" in log
+    assert "--eval-seed 100000" in log and "--eval-horizon 60" in log  # --tiny: 60-step episodes
     runs = [json.loads((out / "lift" / "runs" / "dt1" / f"seed{s}" / "eval.json").read_text()) for s in (0, 1)]
     assert [r["seed"] for r in runs] == [100000, 100000]  # every seed's run on the same evaluation episodes
     seconds = results["meta"]["seconds"]
