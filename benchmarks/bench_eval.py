@@ -3,7 +3,7 @@
 A small generated Lift store is trained for a few gradient steps (the policy's quality does not matter: every
 episode runs to the horizon, so both sides step the same number of times). Then, in this process, on one core:
 
-- dtdata: `_rollout.rollout_seeds(spec, seeds)`, the loop each evaluate worker runs: per episode the reset to
+- dtdata: `sim.rollout.rollout_seeds(spec, seeds)`, the loop each evaluate worker runs: per episode the reset to
   its seed and the load of its recorded model (`_begin`), per step the policy's action (one call per
   episode), env.step, a forward, success and the shaped reward, the observation read, the reward and
   return-to-go bookkeeping and the recorded state.
@@ -57,7 +57,7 @@ def prepare(workdir: Path, mg: int = 4, ph: int = 2, seed: int = 0) -> dict[str,
 def _spec(run_dir: Path, horizon: int) -> Any:
     from dtdata.learn.trainer import load_policy
     from dtdata.pipelines import evaluate as ev
-    from dtdata.pipelines._rollout import RolloutSpec
+    from dtdata.sim.rollout import RolloutSpec
 
     info = ev.read_run(run_dir)
     checkpoint = run_dir / info.checkpoint
@@ -71,7 +71,7 @@ def _spec(run_dir: Path, horizon: int) -> Any:
 def floor_loop(spec: Any, seeds: list[int], actions: list[list[Any]]) -> dict[str, float]:
     """The same envs and seeds set up by evaluate's own `_begin`, then only env.step of the given actions, the
     envs side by side as evaluate steps them: seconds in all, and without the set-up."""
-    from dtdata.pipelines import _rollout as RO
+    from dtdata.sim import rollout as RO
 
     envs = RO._envs(spec.env_args, len(seeds))
     t0 = time.perf_counter()
@@ -90,9 +90,9 @@ def _where(prof: cProfile.Profile) -> dict[str, float]:
     """Seconds (cumulative) of the parts of a rollout, from a profile of rollout_seeds."""
     stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
     parts = {
-        "episode set-up (_begin: reset, model load)": ("_rollout.py", "_begin"),
+        "episode set-up (_begin: reset, model load)": ("sim/rollout.py", "_begin"),
         "env.step (robosuite: controller, 25 substeps)": ("robosuite/environments/base.py", "step"),
-        "policy (act_each: windows to torch, forward)": ("_rollout.py", "act_each"),
+        "policy (act_each: windows to torch, forward)": ("sim/rollout.py", "act_each"),
         "observation reads (sim.env.observe)": ("sim/env.py", "observe"),
         "success and shaped reward (read_signals)": ("sim/env.py", "read_signals"),
         "forward after step (sim.forward)": ("binding_utils.py", "forward"),
@@ -119,7 +119,7 @@ def _share(loop: dict[str, Any], part: str) -> str:
 
 def bench_rollout_loop(spec: Any, episodes: int, repeats: int) -> dict[str, Any]:
     from benchmarks.timing import alternate
-    from dtdata.pipelines import _rollout as RO
+    from dtdata.sim import rollout as RO
 
     seeds = list(range(episodes))
     played = RO.rollout_seeds(spec, seeds)  # warm: policy loaded, envs built; the floor replays its actions
@@ -203,7 +203,7 @@ def section(r: dict[str, Any]) -> str:
         "",
         f"A generated Lift run (a DT trained for 20 steps: every episode runs to the horizon, {loop['horizon']} "
         f"steps). In one process on one core, {loop['episodes']} episodes stepped side by side "
-        f"({loop['steps']} steps): dtdata is evaluate's rollout loop (`_rollout.rollout_seeds`: per episode the "
+        f"({loop['steps']} steps): dtdata is evaluate's rollout loop (`sim.rollout.rollout_seeds`: per episode the "
         "seeded reset and the load of its recorded model, per step the policy, env.step, a forward, success and "
         "shaped reward, the observation read, reward and return-to-go bookkeeping); the floor is the same envs "
         "and seeds set up by the same code, then only env.step of the actions dtdata chose. "
@@ -235,7 +235,7 @@ def section(r: dict[str, Any]) -> str:
         f"time against env.step's {_share(loop, 'env.step')}%, everything else dtdata adds (observation reads, "
         f"signals, the forward, bookkeeping) {_share(loop, 'rest')}%. It is one batch-1 forward per episode and "
         "step, on one thread: a batched call is not batch-invariant on CPU, and an episode's actions must not "
-        "depend on the episodes beside it (pipelines/_rollout.py). The loop calls the policy's forward and head "
+        "depend on the episodes beside it (sim/rollout.py). The loop calls the policy's forward and head "
         "directly (bit for bit Policy.act, tests/test_rollout_act.py), which spares act()'s eval()/train() walk "
         "over every module per call.",
         "",

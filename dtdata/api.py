@@ -34,7 +34,7 @@ from dtdata import schemas as S
 from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
-from dtdata.pipelines.mixing_data import MixPart, mix_transitions, mix_windows
+from dtdata.pipelines.train.mixing_data import MixPart, mix_transitions, mix_windows
 
 __all__ = ["Dataset", "MixPart", "Selection", "mix_transitions", "mix_windows", "open_store"]
 
@@ -184,7 +184,7 @@ class Selection:
         """The selected episodes as n-step transitions for a Q-learner (`dtdata returns` computes the targets):
         a `dtdata.learn.transitions.TransitionArrays`; `TransitionSampler(arrays).sample(B)` gives
         (obs, action, ret, next_obs, discount) batches."""
-        from dtdata.pipelines.transitions_data import load_transitions
+        from dtdata.pipelines.train.transitions_data import load_transitions
 
         return load_transitions(self.store, self.task, self.episode_ids, self.lengths, reward, tuple(obs_keys))
 

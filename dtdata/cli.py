@@ -569,7 +569,7 @@ def train(
     digest.start_all(inputs)  # a store folder is skipped; see convert
     from dtdata.pipelines import compare as compare_pipeline
     from dtdata.pipelines import train as pipeline
-    from dtdata.pipelines.mixing_data import parse_mix
+    from dtdata.pipelines.train.mixing_data import parse_mix
     from dtdata.quality import parse_top
 
     def go():

@@ -14,7 +14,7 @@ import pytest
 from dtdata.io.runs import EvalRecord, write_eval
 from dtdata.pipelines import evaluate as E
 from dtdata.pipelines import train as T
-from dtdata.pipelines._rollout import EpisodeRollout
+from dtdata.sim.rollout import EpisodeRollout
 
 
 def episode(seed: int, success: list[bool], reward: list[float]) -> EpisodeRollout:

@@ -19,9 +19,9 @@ import pytest
 
 from dtdata import rewards as R
 from dtdata.io.store import Store
-from dtdata.pipelines import _rollout as RO
 from dtdata.pipelines import evaluate as E
 from dtdata.pipelines import train as T
+from dtdata.sim import rollout as RO
 
 SEED = 11
 CONTEXT = 4  # far shorter than the episodes: every window after the 4th evicts a step
@@ -143,7 +143,7 @@ def test_sliding_windows_are_the_training_samplers(played, run_dir, tmp_path):
     the training sampler's window at that step of the recorded rollout, read back as training reads a store."""
     from dtdata.learn.trainer import load_policy
     from dtdata.learn.windows import EpisodeArrays, WindowSampler
-    from dtdata.pipelines.training_data import DataSpec, load
+    from dtdata.pipelines.train.training_data import DataSpec, load
 
     spec, _, first, actor, ep = played
     assert first > 5 * CONTEXT

@@ -1,4 +1,4 @@
-"""Mixing sources at fixed ratios with optional PER priorities (learn/mixing.py, pipelines/mixing_data.py):
+"""Mixing sources at fixed ratios with optional PER priorities (learn/mixing.py, pipelines/train/mixing_data.py):
 ratios hold in every batch, priorities give the right frequencies (χ² on many seeded draws), weights follow
 the formula."""
 
@@ -16,9 +16,9 @@ from dtdata.errors import ConfigError, StoreError
 from dtdata.learn import mixing as M
 from dtdata.learn.transitions import TransitionArrays, TransitionSampler
 from dtdata.learn.windows import EpisodeArrays, Normalizer, WindowSampler
-from dtdata.pipelines.mixing_data import parse_mix, resolve
 from dtdata.pipelines.returns import ReturnsConfig
 from dtdata.pipelines.returns import run as returns
+from dtdata.pipelines.train.mixing_data import parse_mix, resolve
 from tests.quality_helpers import add_rewards, make_store
 
 

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 from dtdata.api import open_store
 from dtdata.cli import app
 from dtdata.learn.windows import Normalizer
-from dtdata.pipelines.mixing_data import episode_arrays, window_mix
-from dtdata.pipelines.training_data import DataSpec
+from dtdata.pipelines.train.mixing_data import episode_arrays, window_mix
+from dtdata.pipelines.train.training_data import DataSpec
 from tests.quality_helpers import add_rewards, make_store
 
 runner = CliRunner()

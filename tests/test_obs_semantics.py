@@ -219,8 +219,8 @@ def test_perturbed_state_is_caught(oracle_pairs, tmp_path):
 def test_rollout_observations_follow_the_mode(mode):
     """What evaluation feeds a policy equals what the mode's extraction reads from the rollout's own states
     (robomimic: dataset_states_to_obs.py's single pass), not what env.step() returned."""
-    from dtdata.pipelines import _rollout as RO
     from dtdata.sim import env as E
+    from dtdata.sim import rollout as RO
 
     args = E.default_env_args("can", reward_shaping=True)
     env = E.make_env(args, seed=0)

@@ -1,4 +1,4 @@
-"""evaluate's per-episode actions (pipelines/_rollout.act_each): Policy.act's actions, bit for bit."""
+"""evaluate's per-episode actions (sim/rollout.act_each): Policy.act's actions, bit for bit."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def test_act_each_gives_policy_act_s_actions_bit_for_bit(head, tokens):
     import torch
 
     from dtdata.learn.model import INPUT_KEYS, ModelConfig, Policy
-    from dtdata.pipelines._rollout import _acting, act_each
+    from dtdata.sim.rollout import _acting, act_each
 
     torch.manual_seed(0)
     config = ModelConfig(state_dim=9, act_dim=7, context=5, d_model=32, n_layer=2, n_head=2, d_ff=64, head=head,
@@ -46,7 +46,7 @@ def test_act_each_gives_policy_act_s_actions_bit_for_bit(head, tokens):
 
 def test_a_policy_in_training_mode_or_another_actor_acts_through_its_own_act():
     from dtdata.learn.model import ModelConfig, Policy
-    from dtdata.pipelines._rollout import _acting
+    from dtdata.sim.rollout import _acting
 
     policy = Policy(ModelConfig(state_dim=3, act_dim=2, context=2, d_model=16, n_layer=1, n_head=2, d_ff=32))
     assert policy.training and _acting(policy) == policy.act
@@ -64,7 +64,7 @@ def test_a_prompted_policy_acts_as_its_act_too():
 
     from dtdata.learn.model import INPUT_KEYS, PROMPT_KEYS, ModelConfig, Policy
     from dtdata.learn.prompts import attach
-    from dtdata.pipelines._rollout import act_each
+    from dtdata.sim.rollout import act_each
 
     torch.manual_seed(1)
     config = ModelConfig(state_dim=4, act_dim=3, context=3, d_model=16, n_layer=1, n_head=2, d_ff=32, prompt=2)

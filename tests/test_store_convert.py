@@ -74,8 +74,8 @@ def test_changed_file_replaces_its_episodes_and_orphaned_models(tmp_path):
 
 
 def test_train_select_remakes_a_stale_selection(tmp_path):
-    from dtdata.pipelines import stages as _stages
-    from dtdata.pipelines.stages import StageLog
+    from dtdata.pipelines.train import stages as _stages
+    from dtdata.pipelines.train.stages import StageLog
 
     src, store = _prepared(tmp_path)
     _ok("convert", str(src), "--out", str(store), "--force")

@@ -186,8 +186,8 @@ def test_diverging_loss_is_one_error_line(one_shot, tmp_path):
 
 def test_selection_names_differ_by_rule(tmp_path):
     """Two --top selections made by different rules never share a name (one would replace the other)."""
-    from dtdata.pipelines.stages import selection_name
-    from dtdata.pipelines.train_config import TrainPipelineConfig
+    from dtdata.pipelines.train.config import TrainPipelineConfig
+    from dtdata.pipelines.train.stages import selection_name
 
     base = dict(inputs=(tmp_path,), out=tmp_path / "run", top=0.25, top_by="steps")
     names = [selection_name(TrainPipelineConfig(**base, **extra))
@@ -199,7 +199,7 @@ def test_selection_names_differ_by_rule(tmp_path):
 
 def test_epochs_set_the_training_length_from_the_data(tmp_path):
     """--epochs E: ceil(E x training steps / batch size) gradient steps; with --steps it is a usage error."""
-    from dtdata.pipelines.train_config import DEFAULT_STEPS
+    from dtdata.pipelines.train.config import DEFAULT_STEPS
 
     config = T.TrainPipelineConfig(inputs=(tmp_path,), out=tmp_path / "run", epochs=2.5, batch_size=64)
     assert config.gradient_steps(data_steps=1000) == 40  # ceil(2.5 * 1000 / 64) = ceil(39.06)

@@ -50,7 +50,7 @@ def test_head_and_tokens_train_and_evaluate(no_fidelity_store, tmp_path, head, t
     from dtdata.learn.model import INPUT_KEYS
     from dtdata.learn.trainer import load_policy
     from dtdata.learn.windows import EpisodeArrays, WindowSampler
-    from dtdata.pipelines.training_data import DataSpec, load
+    from dtdata.pipelines.train.training_data import DataSpec, load
 
     run_dir = tmp_path / "run"
     _cli("train", str(no_fidelity_store), "--out", str(run_dir), "--model", "dt", "--context", str(CONTEXT),

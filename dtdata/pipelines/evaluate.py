@@ -1,7 +1,7 @@
 """`dtdata evaluate`: play a run's policy in robosuite, write `eval.json` and record the rollouts as a store.
 
 N seeded episodes (seed S+i for episode i) are split into chunks played over `--workers` processes, each
-chunk's envs stepped together with one batched policy call per step (`_rollout`). The env comes from the
+chunk's envs stepped together with one batched policy call per step (`sim/rollout.py`). The env comes from the
 env_args the run trained on (its first source's), with reward shaping on; the horizon is the training
 sources' longest (PH 400, MH 500, MG 400) unless given; the target return is the checkpoint's p95 of the
 training returns unless given. The policy sees observations in the semantics of its training data
@@ -59,7 +59,7 @@ class EvaluateConfig:
     engine: str = "local"  # where the chunks are played: local processes or Ray (dtdata.engines)
     address: str | None = None  # the Ray cluster, for engine "ray"
     obs_mode: str | None = None  # observation semantics fed to the policy; None: the training data's
-    prompt_from: str | None = None  # a prompted policy's prompt pool (pipelines/prompt_data); None: the run's own
+    prompt_from: str | None = None  # a prompted policy's prompt pool (pipelines/train/prompt_data); None: the run's own
 
     def __post_init__(self) -> None:
         from dtdata.engines import ENGINES
@@ -142,7 +142,7 @@ def resolve_target(spec: str | float, stats: dict[str, float]) -> float:
 
 def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateResult:
     from dtdata.learn.trainer import load_policy
-    from dtdata.pipelines._rollout import RolloutSpec
+    from dtdata.sim.rollout import RolloutSpec
 
     t0 = time.perf_counter()
     run_info = read_run(config.run_dir)
@@ -153,7 +153,7 @@ def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateRes
     obs_mode, obs_mode_from = (config.obs_mode, "config") if config.obs_mode else training_obs_mode(run_info)
     prompts, prompt_record = None, None
     if meta.model_config.prompt:
-        from dtdata.pipelines.prompt_data import evaluation_prompts
+        from dtdata.pipelines.train.prompt_data import evaluation_prompts
 
         seeds = [config.seed + i for i in range(config.episodes)]
         prompts, prompt_record = evaluation_prompts(config.run_dir, run_info, config.prompt_from, meta.normalizer,
@@ -223,7 +223,7 @@ def reward_params(definition: dict[str, Any]) -> R.RewardParams:
 
 def _play(spec: Any, config: EvaluateConfig, progress: Progress | None) -> list[Any]:
     from dtdata.engines import get_engine
-    from dtdata.pipelines._rollout import rollout_seeds
+    from dtdata.sim.rollout import rollout_seeds
 
     seeds = [config.seed + i for i in range(config.episodes)]
     size = max(1, min(config.envs_per_worker, math.ceil(len(seeds) / config.workers)))

@@ -24,7 +24,7 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError
 from dtdata.io import lerobot as lr
 from dtdata.io.store import Store, column_to_numpy, episode_runs
-from dtdata.pipelines.training_data import known_selections
+from dtdata.pipelines.train.training_data import known_selections
 
 log = logging.getLogger(__name__)
 

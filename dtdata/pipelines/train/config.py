@@ -55,7 +55,7 @@ class TrainPipelineConfig:
     eval_horizon: int | None = None
     eval_seed: int = 0  # evaluation episode i is played with env seed eval_seed + i
     workers: int = 1
-    # batches mixed from several sources at fixed ratios (pipelines/mixing_data.py): ((name, ratio), ...)
+    # batches mixed from several sources at fixed ratios (pipelines/train/mixing_data.py): ((name, ratio), ...)
     mix: tuple[tuple[str, float], ...] | None = None
     priority: str | None = None  # an episodes or steps column the windows are drawn by (PER, p^alpha)
     alpha: float = 0.6  # the importance weights (beta) are not applied to a DT's or BC's loss

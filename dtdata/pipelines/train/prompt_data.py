@@ -1,5 +1,5 @@
 """Prompt pools out of stores (`dtdata train --prompt K --prompt-from SRC`, `dtdata evaluate --prompt-from SRC`):
-the demonstrations prompts are cut from (learn/prompts.py), chosen as a --mix source is (pipelines/mixing_data:
+the demonstrations prompts are cut from (learn/prompts.py), chosen as a --mix source is (pipelines/train/mixing_data:
 `demos`, a source or filter key of the store, a store or run folder, PATH#MASK).
 
 A run records its pool (store, task, episode ids) in run.json, so evaluation prompts from the same
@@ -18,7 +18,7 @@ import numpy as np
 
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
-from dtdata.pipelines.mixing_data import DEMOS, check_same_reward, episode_arrays, resolve
+from dtdata.pipelines.train.mixing_data import DEMOS, check_same_reward, episode_arrays, resolve
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,7 @@ class PromptData:
 
 def pool(demos: Any, name: str, k: int, reward: str, obs_keys: Sequence[str]) -> PromptData:
     """The pool `name` names, `demos` being the selection `demos` stands for."""
-    from dtdata.pipelines.mixing_data import MixPart
+    from dtdata.pipelines.train.mixing_data import MixPart
 
     chosen = resolve(name, demos)
     where = chosen.store.path / chosen.task
@@ -50,7 +50,7 @@ def pool(demos: Any, name: str, k: int, reward: str, obs_keys: Sequence[str]) ->
 def training_pool(store: Any, task: str, spec: Any, name: str | None, k: int, state_dim: int) -> PromptData:
     """`dtdata train --prompt K [--prompt-from SRC]`: the pool, SRC defaulting to the training data."""
     from dtdata.api import Selection
-    from dtdata.pipelines.training_data import choose_episodes
+    from dtdata.pipelines.train.training_data import choose_episodes
 
     demos = Selection(store, task, choose_episodes(store, task, spec))
     data = pool(demos, name or DEMOS, k, spec.reward, spec.obs_keys)

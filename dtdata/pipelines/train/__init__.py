@@ -8,6 +8,10 @@ definition are kept, a `--top` selection with the same definition is not made ag
 The run folder holds `run.json` (the config, the resolved model and training options, the data summary and
 the env_args evaluation needs), `checkpoint.pt` and `metrics.parquet` (the trainer's, with the evaluation
 added on the last step), then `eval.json` and `rollouts/` from `dtdata evaluate`.
+
+Beside it: `config` (TrainPipelineConfig and its checks), `stages` (each stage reused or run, and logged), and
+the loaders of the training data: `training_data` (windows of one store), `mixing_data` (`--mix`), `prompt_data`
+(`--prompt`) and `transitions_data` (transitions for Q-learners, through dtdata.api).
 """
 
 from __future__ import annotations
@@ -34,11 +38,11 @@ from dtdata.io.runs import (
     RunRecord,
 )
 from dtdata.io.store import Store
-from dtdata.pipelines import stages as ST
 from dtdata.pipelines.evaluate import EvaluateResult
-from dtdata.pipelines.stages import StageLog, StageSummary, require_inputs
-from dtdata.pipelines.train_config import TrainPipelineConfig, usage_error
-from dtdata.pipelines.training_data import DataSpec, TrainingData
+from dtdata.pipelines.train import stages as ST
+from dtdata.pipelines.train.config import TrainPipelineConfig, usage_error
+from dtdata.pipelines.train.stages import StageLog, StageSummary, require_inputs
+from dtdata.pipelines.train.training_data import DataSpec, TrainingData
 from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -154,7 +158,7 @@ def _check_run_dir(out: Path) -> Path:
 
 def _load(config: TrainPipelineConfig, store: Store, task: str, select: str | None,
           files: tuple[str, ...] | None) -> TrainingData:
-    from dtdata.pipelines import training_data
+    from dtdata.pipelines.train import training_data
 
     return training_data.load(store, _spec(config, task, select, files))
 
@@ -169,17 +173,17 @@ def _mix(config: TrainPipelineConfig, store: Store, task: str, select: str | Non
     """With --mix or --priority: the WindowMix to train on and what run.json records of its sources."""
     if config.mix is None and config.priority is None:
         return None
-    from dtdata.pipelines.mixing_data import window_mix
+    from dtdata.pipelines.train.mixing_data import window_mix
 
     return window_mix(store, task, _spec(config, task, select, files), config.mix, config.priority, config.alpha)
 
 
 def _prompts(config: TrainPipelineConfig, store: Store, task: str, select: str | None,
              files: tuple[str, ...] | None, data: TrainingData) -> Any:
-    """With --prompt K: the prompt pool (pipelines/prompt_data.PromptData)."""
+    """With --prompt K: the prompt pool (pipelines/train/prompt_data.PromptData)."""
     if not config.prompt:
         return None
-    from dtdata.pipelines.prompt_data import training_pool
+    from dtdata.pipelines.train.prompt_data import training_pool
 
     return training_pool(store, task, _spec(config, task, select, files), config.prompt_from, config.prompt,
                          int(data.arrays.states.shape[1]))

@@ -187,7 +187,7 @@ def window_mix(store: Any, task: str, spec: Any, mix: Sequence[tuple[str, float]
     """`dtdata train --mix`: the WindowMix of the named sources (`demos` = the episodes `spec` chooses) and
     what run.json records of each (name, store, task, episodes, steps, ratio)."""
     from dtdata.api import Selection
-    from dtdata.pipelines.training_data import choose_episodes
+    from dtdata.pipelines.train.training_data import choose_episodes
 
     demos = Selection(store, task, choose_episodes(store, task, spec))
     parts = [MixPart(name, resolve(name, demos), ratio) for name, ratio in (mix or ((DEMOS, 1.0),))]

@@ -1,7 +1,7 @@
 """The data stages of the one-shot `dtdata train`: each decides whether its work is already done, and runs the
 pipeline of its verb (convert, relabel, quality, select) when it is not.
 
-Imports: train_config (the config type) and the verbs' pipelines; pipelines/train.py imports this module,
+Imports: train_config (the config type) and the verbs' pipelines; pipelines/train/__init__.py imports this module,
 never the other way round. Each stage records itself in a `StageLog` (done or reused, how long, a detail).
 """
 
@@ -19,7 +19,7 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError, DtdataError, InputError, StoreError
 from dtdata.io.runs import STORE_DIR
 from dtdata.io.store import Store
-from dtdata.pipelines.train_config import TrainPipelineConfig
+from dtdata.pipelines.train.config import TrainPipelineConfig
 from dtdata.progress import Progress
 
 log = logging.getLogger(__name__)
