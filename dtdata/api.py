@@ -29,12 +29,12 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from dtdata import quality as Q
 from dtdata import schemas as S
-from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
 from dtdata.pipelines.train.mixing_data import MixPart, mix_transitions, mix_windows
+from dtdata.quality import episodes as Q
+from dtdata.quality import scores as SC
 
 __all__ = ["Dataset", "MixPart", "Selection", "mix_transitions", "mix_windows", "open_store"]
 
@@ -107,7 +107,7 @@ class Dataset:
         expression); mask: filter keys the episodes must all carry (robomimic masks or selection names);
         sources: "ph,mh" or ["ph", "mh"]; top: "10%", 0.1 or 10, taken among the filtered episodes, needing
         `return.<reward>` from `dtdata quality`; by: "trajectories" or "steps" (DESIGN.md's two %BC rules);
-        score: rank by `quality.<score>` (dtdata.scores) instead of the return.
+        score: rank by `quality.<score>` (dtdata.quality.scores) instead of the return.
         """
         task = self._task(task)
         masks = (mask,) if isinstance(mask, str) else tuple(mask or ())

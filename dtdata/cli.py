@@ -362,10 +362,10 @@ def quality(
     """Rank episodes: return, success, success_step and percentile per episode into episodes.parquet; a table per
     source and the rank correlations that show whether a reward ranks PH above MH above MG; quality scores."""
     from dtdata.pipelines import quality as pipeline
-    from dtdata.pipelines import scoring
+    from dtdata.quality import store as quality_store
 
     result = _call(lambda: pipeline.run(pipeline.QualityConfig(
-        store, tuple(reward or ()), task, tuple(score or ("auto",)), scoring.parse_against(against))))
+        store, tuple(reward or ()), task, tuple(score or ("auto",)), quality_store.parse_against(against))))
     if as_json:
         _print_json(result.to_dict())
         return
@@ -447,8 +447,8 @@ def select_episodes(
 ) -> None:
     """Select episodes (%BC's top X% by return or a quality score, and/or filters) and store them as a named
     filter key."""
-    from dtdata import quality as lib
     from dtdata.pipelines import select as pipeline
+    from dtdata.quality import episodes as lib
 
     src = None if sources is None else tuple(s.strip() for s in sources.split(",") if s.strip())
     result = _call(lambda: pipeline.run(pipeline.SelectConfig(
@@ -570,7 +570,7 @@ def train(
     from dtdata.pipelines import compare as compare_pipeline
     from dtdata.pipelines import train as pipeline
     from dtdata.pipelines.train.mixing_data import parse_mix
-    from dtdata.quality import parse_top
+    from dtdata.quality.episodes import parse_top
 
     def go():
         from dtdata.schemas import DEFAULT_OBS_KEYS

@@ -10,12 +10,12 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.cli import app
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store
 from dtdata.pipelines.quality import QualityConfig, run
+from dtdata.quality import episodes as Q
 from tests.quality_helpers import add_rewards, make_store
 
 runner = CliRunner()

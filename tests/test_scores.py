@@ -11,7 +11,6 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from dtdata import scores as SC
 from dtdata.cli import app
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io import robomimic as rm
@@ -20,15 +19,16 @@ from dtdata.learn.loglik import LoglikConfig, bc_loglik, groups_of
 from dtdata.pipelines.convert import ConvertConfig
 from dtdata.pipelines.convert import run as convert
 from dtdata.pipelines.quality import QualityConfig, run
+from dtdata.quality import scores as SC
 from tests.factories import LIFT_ENV_ARGS
 from tests.quality_helpers import add_rewards
 
 runner = CliRunner()
 
 
-def _ep(actions, eef=None, obj=None, success=None, dense=None) -> SC.EpisodeArrays:
+def _ep(actions, eef=None, obj=None, success=None, dense=None) -> SC.ScoredEpisode:
     f = (lambda x: None if x is None else np.asarray(x, dtype=np.float64))  # noqa: E731
-    return SC.EpisodeArrays(f(actions), f(eef), f(obj), None if success is None else np.asarray(success, bool),
+    return SC.ScoredEpisode(f(actions), f(eef), f(obj), None if success is None else np.asarray(success, bool),
                             f(dense))
 
 

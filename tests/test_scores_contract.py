@@ -8,12 +8,12 @@ import itertools
 import numpy as np
 import pytest
 
-from dtdata import scores as SC
+from dtdata.quality import scores as SC
 
 
-def ep(actions, eef=None, obj=None, success=None, dense=None) -> SC.EpisodeArrays:
+def ep(actions, eef=None, obj=None, success=None, dense=None) -> SC.ScoredEpisode:
     arr = lambda x: None if x is None else np.asarray(x, dtype=np.float64)  # noqa: E731
-    return SC.EpisodeArrays(arr(actions), arr(eef), arr(obj), None if success is None else np.asarray(success, bool),
+    return SC.ScoredEpisode(arr(actions), arr(eef), arr(obj), None if success is None else np.asarray(success, bool),
                             arr(dense))
 
 

@@ -8,7 +8,6 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from dtdata import quality as Q
 from dtdata.cli import app
 from dtdata.errors import ConfigError
 from dtdata.io.store import Store
@@ -16,6 +15,7 @@ from dtdata.pipelines import info
 from dtdata.pipelines.quality import QualityConfig
 from dtdata.pipelines.quality import run as quality
 from dtdata.pipelines.select import SelectConfig, run
+from dtdata.quality import episodes as Q
 from tests.quality_helpers import add_rewards, make_store
 
 runner = CliRunner()

@@ -6,8 +6,8 @@ from __future__ import annotations
 import polars as pl
 import pytest
 
-from dtdata import quality as Q
 from dtdata.errors import ConfigError
+from dtdata.quality import episodes as Q
 
 ALLOWED = '(allowed: column names, literals, comparisons, and/or/not, in [list], "key" in filter_keys, arithmetic)'
 
@@ -112,7 +112,7 @@ def test_rank_statistics_of_two_and_of_the_tiers():
 def test_scores_registry_errors_and_judging_order():
     import numpy as np
 
-    from dtdata import scores as SC
+    from dtdata.quality import scores as SC
 
     with pytest.raises(ConfigError) as info:
         SC.get("speed")

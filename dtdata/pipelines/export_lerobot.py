@@ -19,12 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError
 from dtdata.io import lerobot as lr
 from dtdata.io.store import Store, column_to_numpy, episode_runs
 from dtdata.pipelines.train.training_data import known_selections
+from dtdata.quality import episodes as Q
 
 log = logging.getLogger(__name__)
 

@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, InputError, StoreError
 from dtdata.io.runs import ROLLOUTS_DIR, RunRecord, is_run_dir, read_eval_json
 from dtdata.io.store import Store
 from dtdata.progress import Progress
+from dtdata.quality import episodes as Q
 from dtdata.viz import cameras as C
 from dtdata.viz import episodes as V
 

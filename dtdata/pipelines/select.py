@@ -12,14 +12,13 @@ from typing import Any
 import polars as pl
 import pyarrow as pa
 
-from dtdata import quality as Q
 from dtdata import schemas as S
-from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.manifest import SelectionRecord, TaskMeta, selection_stale_reason
 from dtdata.io.store import Store, Transaction
-from dtdata.pipelines import quality as quality_pipeline
-from dtdata.pipelines import scoring
+from dtdata.quality import episodes as Q
+from dtdata.quality import scores as SC
+from dtdata.quality import store as quality_store
 
 log = logging.getLogger(__name__)
 
@@ -37,11 +36,11 @@ class SelectConfig:
     sources: tuple[str, ...] | None = None
     masks: tuple[str, ...] = ()  # filter keys every selected episode must carry
     task: str | None = None  # None: every task, each ranked among its own episodes
-    score: str | None = None  # rank --top by this quality score (dtdata.scores) instead of the return
+    score: str | None = None  # rank --top by this quality score (dtdata.quality.scores) instead of the return
 
     def __post_init__(self) -> None:
         if self.score is not None:
-            scoring.check_rank_by(self.score, self.top)
+            quality_store.check_rank_by(self.score, self.top)
         if self.top is not None and not (0 < self.top <= 1):
             raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
         if self.by not in Q.TOP_BY:
@@ -151,13 +150,13 @@ def _episodes_ranked_by(store: Store, txn: Transaction, task: str, config: Selec
     """The task's episodes, with current `return.<reward>` columns (computed and written here if missing)."""
     episodes = store.episodes(task)
     if config.score is not None and config.top is not None:
-        return scoring.ranked_by_score(store, txn, task, episodes, config.score)
-    if config.top is None or quality_pipeline.is_current(store.meta(task), episodes.columns, config.reward):
+        return quality_store.ranked_by_score(store, txn, task, episodes, config.score)
+    if config.top is None or quality_store.returns_are_current(store.meta(task), episodes.columns, config.reward):
         return episodes
-    rewards = quality_pipeline.rewards_to_compute(store, task, (config.reward,))
+    rewards = quality_store.rewards_to_compute(store, task, (config.reward,))
     log.info("computing quality of %s by %s first", task, config.reward)
-    frame = quality_pipeline.compute_task(store, task, rewards)
-    quality_pipeline.write_task(txn, task, frame, rewards)
+    frame = quality_store.compute_returns(store, task, rewards)
+    quality_store.write_returns(txn, task, frame, rewards)
     return frame
 
 

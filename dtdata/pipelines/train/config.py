@@ -12,10 +12,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from dtdata import quality as Q
 from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.errors import ConfigError
+from dtdata.quality import episodes as Q
 
 DEFAULT_STEPS = 3000  # gradient steps when neither --steps nor --epochs is given
 
@@ -35,7 +35,7 @@ class TrainPipelineConfig:
     select: str | None = None  # a selection or filter key to train on (%BC)
     top: float | None = None  # make a top-X selection first (a fraction in (0, 1]) and train on it
     top_by: str = "trajectories"
-    score: str | None = None  # --top ranks by this quality score (dtdata.scores) instead of the return
+    score: str | None = None  # --top ranks by this quality score (dtdata.quality.scores) instead of the return
     sources: tuple[str, ...] | None = None
     task: str | None = None
     store: Path | None = None  # where HDF5 inputs are converted to; None: RUN_DIR/store
@@ -75,7 +75,7 @@ class TrainPipelineConfig:
         if self.top is not None and not 0 < self.top <= 1:
             raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
         if self.score is not None:
-            from dtdata.pipelines.scoring import check_rank_by
+            from dtdata.quality.store import check_rank_by
 
             check_rank_by(self.score, self.top, "--score")
         if self.top_by not in Q.TOP_BY:

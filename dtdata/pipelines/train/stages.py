@@ -14,13 +14,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, DtdataError, InputError, StoreError
 from dtdata.io.runs import STORE_DIR
 from dtdata.io.store import Store
 from dtdata.pipelines.train.config import TrainPipelineConfig
 from dtdata.progress import Progress
+from dtdata.quality import episodes as Q
 
 log = logging.getLogger(__name__)
 
@@ -104,14 +104,15 @@ def relabel_stage(config: TrainPipelineConfig, store: Store, task: str, stages: 
 def quality_stage(config: TrainPipelineConfig, store: Store, task: str, stages: StageLog) -> Store:
     """Returns, success and percentiles of every relabelled reward whose columns are missing or stale."""
     from dtdata.pipelines import quality
+    from dtdata.quality import store as quality_store
 
     meta = store.meta(task)
     columns = store.episodes(task).columns
     with stages.stage("quality") as note:
-        if quality.is_current(meta, columns, config.reward):
+        if quality_store.returns_are_current(meta, columns, config.reward):
             note.update(status="reused", detail=f"{S.return_column(config.reward)} is current")
             return store
-        stale = tuple(r for r in meta.rewards if not quality.is_current(meta, columns, r))
+        stale = tuple(r for r in meta.rewards if not quality_store.returns_are_current(meta, columns, r))
         quality.run(quality.QualityConfig(store.path, rewards=stale, task=task))
         note["detail"] = ", ".join(stale)
     return Store.open(store.path)

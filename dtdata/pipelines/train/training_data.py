@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from dtdata import quality as Q
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
+from dtdata.quality import episodes as Q
 
 log = logging.getLogger(__name__)
 

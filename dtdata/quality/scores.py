@@ -44,7 +44,7 @@ def object_position(task: str) -> slice:
 
 
 @dataclass(frozen=True)
-class EpisodeArrays:
+class ScoredEpisode:
     """One episode's steps (t = 0..N-1) as a score reads them; a column the store lacks is None."""
 
     actions: np.ndarray  # [N, A], the gripper command last
@@ -65,7 +65,7 @@ class ScoreDef:
     sign: float  # +1: a higher measure is better; -1: a lower one is; the column holds sign · measure
     unit: str
     help: str
-    measure: Callable[[EpisodeArrays], float | None] | None = None  # per episode; None: undefined (ranks last)
+    measure: Callable[[ScoredEpisode], float | None] | None = None  # per episode; None: undefined (ranks last)
     learned: bool = False  # needs the whole task (dtdata.learn.loglik), not one episode at a time
 
     @property
@@ -76,7 +76,7 @@ class ScoreDef:
     def percentile(self) -> str:
         return score_percentile_column(self.name)
 
-    def score(self, ep: EpisodeArrays) -> float | None:
+    def score(self, ep: ScoredEpisode) -> float | None:
         assert self.measure is not None, f"{self.name} is computed over a task"
         value = self.measure(ep)
         return None if value is None or math.isnan(value) else self.sign * float(value)
@@ -94,25 +94,25 @@ def score_percentile_column(name: str) -> str:
 # --- the measures ---------------------------------------------------------------------------------------------
 
 
-def length(ep: EpisodeArrays) -> float:
+def length(ep: ScoredEpisode) -> float:
     """Steps N: the baseline every other score must beat (shorter demonstrations are better ones, often)."""
     return float(ep.length)
 
 
-def return_rate(ep: EpisodeArrays) -> float:
+def return_rate(ep: ScoredEpisode) -> float:
     """Dense return per step: Σ_t dense_t / N."""
     assert ep.dense is not None
     return float(np.sum(ep.dense)) / max(ep.length, 1)
 
 
-def time_to_success(ep: EpisodeArrays) -> float | None:
+def time_to_success(ep: ScoredEpisode) -> float | None:
     """Steps to the first success, t* + 1; None (ranked below every success) if it never succeeds."""
     assert ep.success is not None
     hits = np.flatnonzero(ep.success)
     return float(hits[0] + 1) if hits.size else None
 
 
-def idle_fraction(ep: EpisodeArrays) -> float:
+def idle_fraction(ep: ScoredEpisode) -> float:
     """Share of the N-1 transitions with every arm command below ACTION_EPS and the end effector moving less
     than MOTION_EPS; the gripper command is left out (holding it open or closed is no motion)."""
     assert ep.eef is not None
@@ -123,7 +123,7 @@ def idle_fraction(ep: EpisodeArrays) -> float:
     return float(np.mean(quiet & still))
 
 
-def jerk(ep: EpisodeArrays) -> float:
+def jerk(ep: ScoredEpisode) -> float:
     """Mean squared third difference of the arm commands, mean_t ‖a_{t+3} − 3a_{t+2} + 3a_{t+1} − a_t‖²."""
     arm = ep.actions[:, :-1]
     if ep.length < 4:
@@ -132,7 +132,7 @@ def jerk(ep: EpisodeArrays) -> float:
     return float(np.mean(np.sum(third**2, axis=1)))
 
 
-def grasp_step(ep: EpisodeArrays) -> int | None:
+def grasp_step(ep: ScoredEpisode) -> int | None:
     """The first t at which the object has risen LIFT_EPS above its start (it is held), None if never."""
     assert ep.obj is not None
     rise = ep.obj[:, 2] - ep.obj[0, 2]
@@ -140,7 +140,7 @@ def grasp_step(ep: EpisodeArrays) -> int | None:
     return int(hits[0]) if hits.size else None
 
 
-def path_efficiency(ep: EpisodeArrays) -> float:
+def path_efficiency(ep: ScoredEpisode) -> float:
     """Straight-line distance from the start to where the object was grasped over the end effector's path
     length to there, in [0, 1]; 0 if the object is never grasped, 1 for a grasp at the first step."""
     assert ep.eef is not None
@@ -152,7 +152,7 @@ def path_efficiency(ep: EpisodeArrays) -> float:
     return 1.0 if path <= 1e-12 else min(straight / path, 1.0)
 
 
-def gripper_reversals(ep: EpisodeArrays) -> float:
+def gripper_reversals(ep: ScoredEpisode) -> float:
     """Open/close reversals of the gripper command: sign changes of a_t[-1], a command within ±GRIP_EPS of 0
     holding the previous one."""
     g = ep.actions[:, -1]

@@ -1,31 +1,119 @@
-"""Quality scores of a task's episodes (dtdata.scores) read from the store, written as `quality.<name>` and
-`percentile.quality.<name>` episode columns, and judged against an ordering (`dtdata quality --against`)."""
+"""A task's quality columns in a store: per-episode returns and their percentiles (`return.<reward>`,
+`percentile.<reward>`, success, success_step) and the quality scores (`quality.<name>`,
+`percentile.quality.<name>`), computed from the steps one row group at a time, staged in a transaction with
+the parameters they were computed with, and checked for being current; and the scores judged against an ordering
+(`dtdata quality --against`). The pure computations are dtdata.quality.episodes and dtdata.quality.scores."""
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from dtdata import quality as Q
 from dtdata import schemas as S
-from dtdata import scores as SC
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.manifest import TaskMeta
 from dtdata.io.store import Store, Transaction, column_to_numpy
+from dtdata.quality import episodes as Q
+from dtdata.quality import scores as SC
 
 log = logging.getLogger(__name__)
+
+# --- returns and percentiles (`return.<reward>`, `percentile.<reward>`) -----------------------------------
+
+
+def rewards_to_compute(store: Store, task: str, asked: tuple[str, ...]) -> list[str]:
+    """The rewards to rank a task by; each must be relabelled (or be `recorded` with a recorded reward column)."""
+    relabelled = list(store.meta(task).rewards)
+    if not asked or asked == ("all",):
+        if not relabelled:
+            raise StoreError(
+                f"task {task!r} has no relabelled rewards; run `dtdata relabel {store.path}` first "
+                "(or pass --reward recorded to rank by the recorded reward)",
+                file=store.path, field="rewards",
+            )
+        return relabelled
+    for reward in asked:
+        if reward == Q.RECORDED:
+            if not store.meta(task).has_column(S.REWARD):
+                raise StoreError(f"task {task!r} has no recorded reward column", file=store.path, field=S.REWARD)
+        elif reward not in relabelled:
+            have = ", ".join(relabelled) or "none"
+            raise StoreError(
+                f"task {task!r} has no relabelled reward {reward!r} (relabelled: {have}); "
+                f"run `dtdata relabel {store.path} --reward {reward}` first",
+                file=store.path, field="rewards",
+            )
+    return list(asked)
+
+
+def compute_returns(store: Store, task: str, rewards: list[str]) -> pl.DataFrame:
+    """One row per episode of a task: its episodes columns plus returns, success, success_step, percentiles.
+
+    Reads only `episode`, `step`, the reward columns and `success`, one row group at a time.
+    """
+    success = bool(store.meta(task).rewards)  # relabelling writes the `success` column
+    cols = [S.EPISODE, S.STEP, *(Q.steps_reward_column(r) for r in rewards)] + ([S.SUCCESS] if success else [])
+    parts: list[pl.DataFrame] = []
+    for entry in store.meta(task).files():
+        try:
+            for group in store.iter_part_row_groups(entry.part, cols):
+                parts.append(Q.episode_stats(pl.from_arrow(group), rewards, success=success))
+        except (KeyError, pa.ArrowInvalid) as exc:
+            raise StoreError(f"cannot read {', '.join(cols)} ({exc})", file=store.path / entry.part) from None
+    stats = Q.combine_stats(parts, rewards, success=success)
+    # quality columns a previous run wrote are replaced, not joined twice
+    stale = [S.SUCCESS, Q.SUCCESS_STEP, *(c for r in rewards for c in (S.return_column(r), S.percentile_column(r)))]
+    episodes = store.episodes(task).drop(stale, strict=False)
+    frame = episodes.join(stats, on=S.EPISODE, how="left")
+    _check_lengths(frame, store.path / task / S.EPISODES_FILE)
+    return Q.add_percentiles(frame.drop(Q.STEPS_SEEN), rewards)
+
+
+def _check_lengths(frame: pl.DataFrame, path: Path) -> None:
+    bad = frame.filter(pl.col(Q.STEPS_SEEN).is_null() | (pl.col(Q.STEPS_SEEN) != pl.col(Q.LENGTH)))
+    if bad.height:
+        row = bad.row(0, named=True)
+        raise StoreError(
+            f"has {row[Q.STEPS_SEEN] or 0} steps in the steps parts but length {row[Q.LENGTH]}",
+            file=path, episode=row[S.EPISODE], field=Q.LENGTH,
+        )
+
+
+def returns_columns(rewards: list[str], *, success: bool) -> list[str]:
+    cols = [S.SUCCESS, Q.SUCCESS_STEP] if success else []
+    return cols + [c for r in rewards for c in (S.return_column(r), S.percentile_column(r))]
+
+
+def write_returns(txn: Transaction, task: str, frame: pl.DataFrame, rewards: list[str]) -> None:
+    """Stage a task's quality columns and record which reward parameters they were computed with."""
+    txn.reads(task, columns=[Q.LENGTH], files=[f.part for f in txn.meta(task).files()])
+    cols = returns_columns(rewards, success=S.SUCCESS in frame.columns)
+    types = {S.EPISODE: pa.int64(), S.SUCCESS: pa.bool_(), Q.SUCCESS_STEP: pa.int64()}
+    schema = pa.schema([(c, types.get(c, pa.float64())) for c in [S.EPISODE, *cols]])
+    txn.set_episode_columns(task, frame.select(schema.names).to_arrow().cast(schema))
+    txn.record_quality(task, rewards)
+    log.info("quality of %s: %d episodes by %s", task, frame.height, ", ".join(rewards))
+
+
+def returns_are_current(meta: TaskMeta, episode_columns: list[str], reward: str) -> bool:
+    """Whether a task's `return.<reward>` exists and was computed with the reward's current parameters."""
+    return S.return_column(reward) in episode_columns and meta.quality_is_current(reward)
+
+
+# --- scores (`quality.<name>`) --------------------------------------------------------------------------------
 
 #: `--score` values beyond the names: every score the store can give; those but the learned one
 ALL, AUTO = "all", "auto"
 
 
-def resolve(store: Store, task: str, asked: Sequence[str]) -> list[str]:
+def scores_to_compute(store: Store, task: str, asked: Sequence[str]) -> list[str]:
     """The scores to compute: named ones must be computable; `all`/`auto` take those the task's columns allow."""
     columns = store.steps_schema(task).names
     if not asked:
@@ -40,7 +128,7 @@ def resolve(store: Store, task: str, asked: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(asked))
 
 
-def compute(store: Store, task: str, names: Sequence[str], episodes: pl.DataFrame) -> pl.DataFrame:
+def compute_scores(store: Store, task: str, names: Sequence[str], episodes: pl.DataFrame) -> pl.DataFrame:
     """`episode` and, per score, `quality.<name>` and `percentile.quality.<name>`, one row per episode."""
     ids = episodes[S.EPISODE].to_list()
     out = pl.DataFrame({S.EPISODE: ids}, schema={S.EPISODE: pl.Int64})
@@ -67,14 +155,14 @@ def _percentile_of(expr: pl.Expr) -> pl.Expr:
     return pl.when(n > 1).then(100.0 * (rank - 1) / (n - 1)).otherwise(pl.lit(100.0)).cast(pl.Float64)
 
 
-def read_arrays(store: Store, task: str, defs: Sequence[SC.ScoreDef]) -> dict[int, tuple[SC.EpisodeArrays, Any]]:
-    """Per episode id, its EpisodeArrays and (for the learned score) its low-dim state, one row group at a time."""
+def read_arrays(store: Store, task: str, defs: Sequence[SC.ScoreDef]) -> dict[int, tuple[SC.ScoredEpisode, Any]]:
+    """Per episode id, its ScoredEpisode and (for the learned score) its low-dim state, one row group at a time."""
     schema = store.steps_schema(task).names
     wanted = {c for d in defs for c in d.needs if c != "obs.*"}
     state_cols = _state_columns(schema) if any(d.learned for d in defs) else []
     cols = [S.EPISODE, S.ACTION, *sorted(wanted | {c for c in (SC.EEF, SC.OBJECT) if c in schema}), *state_cols]
     cols = list(dict.fromkeys(cols))
-    out: dict[int, tuple[SC.EpisodeArrays, Any]] = {}
+    out: dict[int, tuple[SC.ScoredEpisode, Any]] = {}
     for entry in store.meta(task).files():
         try:
             for group in store.iter_part_row_groups(entry.part, cols):
@@ -90,7 +178,7 @@ def _state_columns(schema: Sequence[str]) -> list[str]:
 
 
 def _episodes_of(group: pa.Table, state_cols: Sequence[str],
-                 position: slice) -> dict[int, tuple[SC.EpisodeArrays, Any]]:
+                 position: slice) -> dict[int, tuple[SC.ScoredEpisode, Any]]:
     ep = group[S.EPISODE].to_numpy()
     cuts = np.flatnonzero(np.diff(ep)) + 1
     spans = zip(np.r_[0, cuts], np.r_[cuts, len(ep)], strict=True)
@@ -108,7 +196,7 @@ def _episodes_of(group: pa.Table, state_cols: Sequence[str],
     out = {}
     for a, b in spans:
         cut = [None if x is None else x[a:b] for x in (eef, obj, success, dense, states)]
-        out[int(ep[a])] = (SC.EpisodeArrays(act[a:b], *cut[:4]), cut[4])
+        out[int(ep[a])] = (SC.ScoredEpisode(act[a:b], *cut[:4]), cut[4])
     return out
 
 
@@ -142,7 +230,7 @@ def definition(name: str) -> dict[str, Any]:
     return record
 
 
-def write(txn: Transaction, task: str, frame: pl.DataFrame, names: Sequence[str]) -> None:
+def write_scores(txn: Transaction, task: str, frame: pl.DataFrame, names: Sequence[str]) -> None:
     """Stage the score columns and record their definitions."""
     if not names:
         return
@@ -152,7 +240,7 @@ def write(txn: Transaction, task: str, frame: pl.DataFrame, names: Sequence[str]
     txn.record_quality_scores(task, {name: definition(name) for name in names})
 
 
-def is_current(meta: TaskMeta, episode_columns: Sequence[str], name: str) -> bool:
+def score_is_current(meta: TaskMeta, episode_columns: Sequence[str], name: str) -> bool:
     return SC.score_column(name) in episode_columns and meta.quality_score(name) == definition(name)
 
 
@@ -207,13 +295,13 @@ def _truth(frame: pl.DataFrame, order: Sequence[str], where: Any) -> tuple[np.nd
     return truth, levels
 
 
-def add_to(store: Store, txn: Transaction, task: str, frame: pl.DataFrame, names: Sequence[str]) -> pl.DataFrame:
+def add_scores(store: Store, txn: Transaction, task: str, frame: pl.DataFrame, names: Sequence[str]) -> pl.DataFrame:
     """`frame` (a task's episodes) with the scores computed, staged into `txn` and joined on."""
     if not names:
         return frame
     txn.reads(task, files=[f.part for f in store.meta(task).files()])
-    scored = compute(store, task, names, frame)
-    write(txn, task, scored, names)
+    scored = compute_scores(store, task, names, frame)
+    write_scores(txn, task, scored, names)
     return frame.drop([c for c in scored.columns if c != S.EPISODE], strict=False).join(scored, on=S.EPISODE)
 
 
@@ -229,8 +317,8 @@ def check_rank_by(score: str, top: float | None, option: str = "--by-score") -> 
 
 def ranked_by_score(store: Store, txn: Transaction, task: str, episodes: pl.DataFrame, score: str) -> pl.DataFrame:
     """The task's episodes with a current `quality.<score>` column (computed and staged here if missing)."""
-    if is_current(store.meta(task), episodes.columns, score):
+    if score_is_current(store.meta(task), episodes.columns, score):
         return episodes
-    names = resolve(store, task, (score,))
+    names = scores_to_compute(store, task, (score,))
     log.info("computing score %s of %s first", score, task)
-    return add_to(store, txn, task, episodes, names)
+    return add_scores(store, txn, task, episodes, names)
