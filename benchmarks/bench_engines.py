@@ -90,6 +90,7 @@ def dispatch_overhead(n: int = 400) -> dict[str, Any]:
 def episode_costs(store: Path, workdir: Path) -> dict[str, Any]:
     """Per-episode replay seconds in one in-process relabel, fitted as fixed + per_state * length."""
     import dtdata.sim.replay as replay
+    from dtdata.sim import workers
 
     real, timed = replay.replay_in_worker, []
     real_prewarm, builds = replay.prewarm, []
@@ -101,13 +102,13 @@ def episode_costs(store: Path, workdir: Path) -> dict[str, Any]:
         return out
 
     def prewarm(*args: Any) -> None:  # relabel builds each env before its map (local engine): timed apart
-        before, t0 = len(replay._WORKER), time.perf_counter()
+        before, t0 = workers.count("replay"), time.perf_counter()
         real_prewarm(*args)
-        if len(replay._WORKER) > before:
+        if workers.count("replay") > before:
             builds.append(time.perf_counter() - t0)
 
     replay.replay_in_worker, replay.prewarm = timing, prewarm
-    replay._WORKER.clear()  # the env is built in this run, as in a fresh process
+    workers.release("replay")  # the env is built in this run, as in a fresh process
     try:
         total, summary = _relabel(store, workdir / "costs", workers=1)
     finally:

@@ -185,13 +185,14 @@ def test_blank_frames_are_found():
 
 def test_an_episode_missing_from_the_results_fails(raw_lift, tmp_path):
     """A finished shard that lacks an episode (a stale or damaged one) is caught before anything is written."""
+    from dtdata import runner as replay_runner
     from dtdata.pipelines import obs as pipeline
 
     store = _store_of(raw_lift, tmp_path / "store")
     config = pipeline.ObsConfig(store, keys=("robot0_eef_pos",))
     s = Store.open(store)
     shards = ShardSet(s.path, "obs", pipeline._shard_key(s, "lift", config, config.request(False)))
-    plan = pipeline.plan_shards(s, s.meta("lift").files()[0], config.shard_episodes)
+    plan = replay_runner.plan_shards(s, s.meta("lift").files()[0], config.shard_episodes)
     assert len(plan) == 1 and len(plan[0].episodes) == 4
     first = s.read_steps("lift", [S.STATE]).filter(pa.compute.equal(pa.compute.field("episode"), 0))
     n = first.num_rows

@@ -15,8 +15,9 @@ from dtdata.cli import app
 from dtdata.io.store import Store
 from dtdata.pipelines.convert import ConvertConfig
 from dtdata.pipelines.convert import run as convert
-from dtdata.pipelines.relabel import MAX_BATCH, RelabelConfig, batch_episodes, batched, run
+from dtdata.pipelines.relabel import RelabelConfig, run
 from dtdata.rewards import RewardParams
+from dtdata.runner import MAX_BATCH, batch_episodes, batched
 from tests.test_bad_input import snapshot
 
 runner = CliRunner()

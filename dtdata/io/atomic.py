@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -35,8 +36,6 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 def link_or_copy(src: str, dst: str) -> None:
     """A hard link (a committed file is shared, never rewritten), or a copy where links are not possible."""
-    import shutil
-
     try:
         os.link(src, dst)
     except OSError:
@@ -54,3 +53,14 @@ def write_table_atomic(table: Any, path: str | Path, **kwargs: Any) -> None:
 
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", **kwargs)
+
+
+def swap_dir(staging: Path, out: Path) -> None:
+    """Move a finished folder into place; an existing one is replaced only once the new one is whole."""
+    if not out.exists():
+        staging.rename(out)
+        return
+    old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+    out.rename(old)
+    staging.rename(out)
+    shutil.rmtree(old, ignore_errors=True)

@@ -22,9 +22,9 @@ import numpy as np
 from dtdata import schemas as S
 from dtdata.errors import ConfigError
 from dtdata.io import lerobot as lr
+from dtdata.io.atomic import swap_dir
 from dtdata.io.store import Store, column_to_numpy, episode_runs
-from dtdata.pipelines.train.training_data import known_selections
-from dtdata.quality import episodes as Q
+from dtdata.quality import store as quality_store
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +59,7 @@ def run(config: Any) -> LeRobotResult:
     try:
         staging.mkdir()
         frames = _write(store, task, plan, staging, config)
-        _swap(staging, out)
+        swap_dir(staging, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return LeRobotResult(out, task, plan["episodes"].height, frames, plan["reward"], plan["state_keys"],
@@ -71,7 +71,8 @@ def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
     meta = store.meta(task)
     schema = store.steps_schema(task)
     specs = store.column_specs(task)
-    episodes = _choose(store, task, config)
+    episodes = quality_store.chosen_episodes(
+        store, task, select=config.select, where=config.where, source=config.source, file=config.file)
     keys = config.state_keys or tuple(k for k in S.DEFAULT_OBS_KEYS if f"obs.{k}" in schema.names)
     obs_keys = sorted(c.removeprefix("obs.") for c in schema.names if c.startswith("obs."))
     for key in keys:
@@ -103,21 +104,6 @@ def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
     return {"episodes": episodes, "state_keys": tuple(keys), "reward": config.reward or "recorded",
             "reward_col": reward_col, "cameras": tuple(_camera(c) for c in cameras), "camera_cols": cameras,
             "features": features, "env_name": meta.env_name, "env_args": meta.env_args()}
-
-
-def _choose(store: Store, task: str, config: Any):
-    episodes = store.episodes(task)
-    if config.select is not None and config.select not in known_selections(store, task, episodes):
-        names = ", ".join(known_selections(store, task, episodes)) or "none"
-        raise ConfigError(f"--select: no selection or filter key {config.select!r} in task {task!r} (known: {names})")
-    masks = (config.select,) if config.select is not None else ()
-    sources = (config.source,) if config.source is not None else None
-    chosen = Q.filter_episodes(episodes, config.where, masks, sources)
-    if config.file is not None:
-        chosen = chosen.filter(chosen["source_file"] == config.file)
-    if chosen.height == 0:
-        raise ConfigError(f"no episode of task {task!r} matches the export's --select/--where/--source/--file")
-    return chosen
 
 
 def _width(spec: S.ColumnSpec) -> int:
@@ -175,12 +161,3 @@ def _frame_columns(part, plan: dict[str, Any], specs: dict[str, S.ColumnSpec]) -
     return out
 
 
-def _swap(staging: Path, out: Path) -> None:
-    """Move the finished dataset into place; an existing one (with --force) only once the new one is whole."""
-    if not out.exists():
-        staging.rename(out)
-        return
-    old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-    out.rename(old)
-    staging.rename(out)
-    shutil.rmtree(old, ignore_errors=True)

@@ -41,8 +41,9 @@ import numpy as np
 
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
+from dtdata.io.atomic import swap_dir
 from dtdata.io.store import Store, column_to_numpy, episode_runs
-from dtdata.pipelines.export_lerobot import _choose, _swap
+from dtdata.quality import store as quality_store
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +101,7 @@ def run(config: Any) -> MinariResult:
     try:
         staging.mkdir()
         counts = _write(store, task, plan, staging / DATA_DIR, dataset_id)
-        _swap(staging, out)
+        swap_dir(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         for p in created:  # namespace folders made for this dataset only
@@ -132,7 +133,8 @@ def _plan(store: Store, task: str, reward: str, config: Any) -> dict[str, Any]:
     left_out = tuple(k for k in recorded if k not in keys)
     if left_out:
         log.warning("obs keys without next_obs left out of the Minari observations: %s", ", ".join(left_out))
-    episodes = _choose(store, task, config)
+    episodes = quality_store.chosen_episodes(
+        store, task, select=config.select, where=config.where, source=config.source, file=config.file)
     obs_space = {"type": "Dict", "subspaces": {k: _box_space(specs[f"obs.{k}"]) for k in keys}}
     return {"episodes": episodes, "reward": reward, "reward_col": S.reward_column(reward), "obs_keys": keys,
             "left_out": left_out,

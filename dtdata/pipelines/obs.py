@@ -2,8 +2,8 @@
 
 Adds or replaces `obs.<key>` (and with `next_obs`, `next_obs.<key>`) steps columns: low-dim keys in the steps
 parts, camera frames (`<camera>_image`, uint8 [H, W, 3], row 0 the top of the picture) in the frames parts.
-Works as relabel does (its shards, resume after a lost worker, one transaction, progress): per-episode work on
-an engine, each finished shard kept on disk, one deterministic aggregate step at the end. The manifest records
+Runs on dtdata.runner, as relabel does (its shards, resume after a lost worker, progress): per-episode work on
+an engine, each finished shard kept on disk, one deterministic aggregate step into one transaction at the end. The manifest records
 what was extracted (`tasks.<task>.obs`: semantics, keys, cameras, size, orientation, renderer).
 
 Checks on what it writes: every episode of the input comes back, row for row; a frame whose pixels are all
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,16 +22,18 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from dtdata import runner
 from dtdata import schemas as S
 from dtdata.engines import ENGINES
-from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError, StoreError
+from dtdata.errors import ConfigError, DtdataError, SimulationError, StoreError
 from dtdata.io.frames import write_frames_part
 from dtdata.io.layout import to_blob
 from dtdata.io.manifest import FileEntry, TaskMeta
 from dtdata.io.shards import ShardSet
 from dtdata.io.store import Store, Transaction, to_arrow
-from dtdata.pipelines.relabel import Shard, plan_shards, shard_inputs
 from dtdata.progress import Progress
+from dtdata.runner import Shard
+from dtdata.sim import observe as O
 from dtdata.sim.observe import ORIENTATION, EpisodeObs, EpisodeStates, ObsRequest
 
 log = logging.getLogger(__name__)
@@ -134,70 +135,38 @@ def run(config: ObsConfig, progress: Progress | None = None) -> ObsResult:
 def _observe_task(store: Store, txn: Transaction, task: str, config: ObsConfig,
                   progress: Progress | None) -> tuple[TaskObs, ShardSet]:
     meta = store.meta(task)
-    eps = store.episodes(task, ["episode", "source_file", "demo", "length", "model_sha256"])
+    eps = store.episodes(task, runner.EPISODE_COLUMNS)
     files = meta.files()
     txn.reads(task, files=[f.part for f in files] + [f.frames_part for f in files if f.frames_part])
-    _check_inputs(store, task, eps)
-    names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
+    runner.check_inputs(store, task, eps, "observations are computed from the recorded states")
     # a store holding next_obs keeps it consistent with the obs it gets
     request = config.request(config.next_obs or any(c.startswith("next_obs.") for c in meta.columns))
     t0 = time.perf_counter()
-    shards = ShardSet(store.path, "obs", _shard_key(store, task, config, request))
-    resumed = shards.count()
-    plans = [(entry, plan_shards(store, entry, config.shard_episodes)) for entry in files]
-    todo = [(entry, sh) for entry, plan in plans for sh in plan if not shards.done(sh.id)]
-    done = eps.height - sum(len(sh.episodes) for _, sh in todo)
-    renderer = _prepare(meta, todo, config, request)
-    shas = dict(eps.select("episode", "model_sha256").iter_rows())
-    results = _observe_all(store, task, todo, config, request, shas)
-    for entry, sh in todo:
-        try:
-            batch = [next(results) for _ in sh.episodes]
-        except DtdataError as exc:
-            file, demo = names.get(exc.episode, (entry.name, None)) if isinstance(exc.episode, int) \
-                else (entry.name, None)
-            raise type(exc)(exc.message, file=file, episode=demo, field=exc.field) from exc
-        shards.write(sh.id, *_shard_result(batch, sh))
-        done += len(sh.episodes)
-        if progress:
-            progress(f"obs {task}", done, eps.height)
-    columns, blanks = _aggregate(store, txn, task, plans, shards, names)
+    renderer = O.render_backend() if config.cameras else None
+    job = runner.ReplayJob(
+        kind="obs", key=_shard_key(store, task, config, request), per_episode=O.observe_in_worker, args=(request,),
+        shard_result=_shard_result, shard_episodes=config.shard_episodes, engine=config.engine,
+        workers=config.workers, address=config.address, inherit=config.workers > 1 and not config.cameras,
+        to_item=lambda ep: EpisodeStates(ep.episode, ep.model_xml, ep.states, ep.actions),
+        prepare=lambda sources: _prepare(meta, sources, config, request),
+    )
+    done = runner.replay_task(store, task, eps, job, progress)
+    columns, blanks = _aggregate(store, txn, task, done.plans, done.shards, done.names)
     _record(txn, task, request, columns, renderer)
     return TaskObs(task, eps.height, int(eps["length"].sum()), time.perf_counter() - t0, sorted(columns),
-                   resumed, renderer, blanks), shards
-
-
-def _check_inputs(store: Store, task: str, eps) -> None:
-    for entry in store.meta(task).files():
-        names = pq.read_schema(store.resolve(entry.part)).names
-        for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
-            if col not in names:
-                raise InputError("missing dataset: observations are computed from the recorded states",
-                                 file=entry.name, field=ds)
-    missing = eps.filter(eps["model_sha256"].is_null())
-    if missing.height:
-        row = missing.row(0, named=True)
-        raise InputError("missing attribute: replay needs the recorded model", file=row["source_file"],
-                         episode=row["demo"], field="model_file")
+                   done.resumed, renderer, blanks), done.shards
 
 
 def _shard_key(store: Store, task: str, config: ObsConfig, request: ObsRequest) -> dict[str, Any]:
-    """Everything a shard's contents depend on: change any of it and old shards are not reused."""
-    files = [(f.name, f.part, f.episodes, f.steps) for f in store.meta(task).files()]
-    return {"task": task, "request": request.__dict__, "files": files, "shard_episodes": config.shard_episodes,
-            "converted_at": store.converted_at}
+    return runner.shard_key(store, task, config.shard_episodes, request=request.__dict__)
 
 
-def _prepare(meta: TaskMeta, todo: list[tuple[FileEntry, Shard]], config: ObsConfig,
-             request: ObsRequest) -> str | None:
-    """Usage errors (unknown keys or cameras) before any work, and the renderer; builds the env here where
-    workers can inherit it (low-dim only: a forked process must not inherit a GL context)."""
-    from dtdata.sim import observe as O
-
-    renderer = O.render_backend() if config.cameras else None
+def _prepare(meta: TaskMeta, sources: list[FileEntry], config: ObsConfig, request: ObsRequest) -> None:
+    """Usage errors (unknown keys or cameras) before any work; builds the env here where workers can inherit
+    it (low-dim only: a forked process must not inherit a GL context)."""
     if config.engine != "local":
-        return renderer
-    for entry in {e.source: e for e, _ in todo}.values():
+        return
+    for entry in sources:
         env_args = meta.env_args(entry.source)
         try:
             if not config.cameras or config.workers == 1:
@@ -208,21 +177,6 @@ def _prepare(meta: TaskMeta, todo: list[tuple[FileEntry, Shard]], config: ObsCon
             if exc.field in ("--keys", "--cameras"):
                 raise ConfigError(exc.message, field=exc.field) from exc
             raise SimulationError(exc.message, file=entry.name, field=exc.field) from exc
-    return renderer
-
-
-def _observe_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], config: ObsConfig,
-                 request: ObsRequest, shas: dict[int, str]) -> Iterator[EpisodeObs]:
-    from dtdata.engines import get_engine
-    from dtdata.sim.observe import observe_in_worker
-
-    engine = get_engine(config.engine, workers=config.workers, address=config.address,
-                        inherit=config.workers > 1 and not config.cameras)
-    meta = store.meta(task)
-    env_of = {sh.id: meta.env_args(entry.source) for entry, sh in todo}
-    inputs = shard_inputs(store, task, [sh for _, sh in todo], shas)
-    items = ((env_of[sh.id], EpisodeStates(ep.episode, ep.model_xml, ep.states, ep.actions)) for sh, ep in inputs)
-    yield from engine.map(observe_in_worker, items, args=(request,))
 
 
 def _shard_result(batch: list[EpisodeObs], sh: Shard) -> tuple[pa.Table, dict[str, Any]]:
@@ -305,19 +259,18 @@ def _record(txn: Transaction, task: str, request: ObsRequest, specs: dict[str, d
 def _update_fidelity(txn: Transaction, task: str, config: ObsRequest, keys: list[str]) -> None:
     """The episodes' recorded observation semantics (relabel's `fidelity.obs_mode`, which evaluation follows)
     now are the extracted ones; the replaced keys' recorded-vs-replay errors are zero by construction."""
-    from dtdata.pipelines.relabel import FIDELITY_PREFIX
     from dtdata.sim.replay import FIDELITY_KEYS
 
     if not set(FIDELITY_KEYS) & set(keys):
         return
     eps = pq.read_table(txn.current(f"{task}/{S.EPISODES_FILE}"))
     n = eps.num_rows
-    cols: dict[str, pa.Array] = {S.EPISODE: eps[S.EPISODE], FIDELITY_PREFIX + "obs_mode": pa.array([config.mode] * n)}
+    cols: dict[str, pa.Array] = {S.EPISODE: eps[S.EPISODE], S.FIDELITY_PREFIX + "obs_mode": pa.array([config.mode] * n)}
     for key in set(FIDELITY_KEYS) & set(keys):
-        if FIDELITY_PREFIX + f"obs_err.{key}" in eps.column_names:
-            cols[FIDELITY_PREFIX + f"obs_err.{key}"] = pa.array(np.zeros(n))
-    if config.mode == "fresh" and FIDELITY_PREFIX + "obs_lag" in eps.column_names:
-        cols[FIDELITY_PREFIX + "obs_lag"] = pa.array(np.zeros(n))
-    if FIDELITY_PREFIX + "diverged" in eps.column_names:
-        cols[FIDELITY_PREFIX + "diverged"] = pa.array(np.zeros(n, dtype=bool))
+        if S.FIDELITY_PREFIX + f"obs_err.{key}" in eps.column_names:
+            cols[S.FIDELITY_PREFIX + f"obs_err.{key}"] = pa.array(np.zeros(n))
+    if config.mode == "fresh" and S.FIDELITY_PREFIX + "obs_lag" in eps.column_names:
+        cols[S.FIDELITY_PREFIX + "obs_lag"] = pa.array(np.zeros(n))
+    if S.FIDELITY_PREFIX + "diverged" in eps.column_names:
+        cols[S.FIDELITY_PREFIX + "diverged"] = pa.array(np.zeros(n, dtype=bool))
     txn.set_episode_columns(task, pa.table(cols))

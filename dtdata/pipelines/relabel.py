@@ -2,16 +2,15 @@
 
 Writes `reward.<name>` and `success` steps columns and `fidelity.*` episodes columns, and records each reward's
 definition in the manifest, in one transaction. A reward already recorded with the same definition is not
-recomputed.
+recomputed. The replay itself runs on dtdata.runner (shards, resume, engines, progress); this module gives it
+the per-episode work (dtdata.sim.replay) and turns the results into columns.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from itertools import groupby, islice
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -19,21 +18,21 @@ import numpy as np
 import pyarrow as pa
 
 from dtdata import rewards as R
+from dtdata import runner
 from dtdata import schemas as S
 from dtdata.engines import ENGINES
-from dtdata.errors import ConfigError, DtdataError, InputError, SimulationError
+from dtdata.errors import ConfigError, DtdataError, SimulationError
 from dtdata.io.manifest import FileEntry
 from dtdata.io.shards import ShardSet
-from dtdata.io.store import Store, Transaction, column_to_numpy, episode_runs
+from dtdata.io.store import Store, Transaction
 from dtdata.progress import Progress
-from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, EpisodeSignals
+from dtdata.sim import replay as RP
+from dtdata.sim.replay import EpisodeSignals
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-MAX_BATCH = 16  # episodes per pool task at most (about 2k states, 0.2 s of replay)
 DIVERGED_TOL = 1e-3  # an episode whose recomputed obs differ from the recorded ones by more is flagged
-FIDELITY_PREFIX = "fidelity."
 
 
 @dataclass(frozen=True)
@@ -99,8 +98,6 @@ def parse_rewards(spec: str) -> tuple[str, ...]:
     return names
 
 
-
-
 def run(config: RelabelConfig, progress: Progress | None = None) -> RelabelResult:
     store = Store.open(config.store)
     tasks = list(config.tasks) if config.tasks else store.tasks
@@ -117,16 +114,6 @@ def run(config: RelabelConfig, progress: Progress | None = None) -> RelabelResul
     return RelabelResult(store.path, summaries)
 
 
-@dataclass(frozen=True)
-class Shard:
-    """A resumable unit of work: consecutive episodes of one row group of one steps part."""
-
-    id: str
-    part: str
-    row_group: int
-    episodes: tuple[int, ...]
-
-
 def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConfig,
                   progress: Progress | None) -> tuple[TaskSummary, ShardSet | None]:
     meta = store.meta(task)
@@ -135,81 +122,54 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
     have_cols = set(store.steps_schema(task).names)
     if all(meta.reward(n) == d and S.reward_column(n) in have_cols for n, d in defs.items()):
         return TaskSummary(task, list(defs), up_to_date=True), None
-    eps = store.episodes(task, ["episode", "source_file", "demo", "length", "model_sha256"])  # read once
+    eps = store.episodes(task, runner.EPISODE_COLUMNS)  # read once
     txn.reads(task, files=[f.part for f in meta.files()])
-    _check_inputs(store, task, eps)
+    runner.check_inputs(store, task, eps, "relabelling replays recorded states")
     t0 = time.perf_counter()
     signals = R.signals_needed(list(defs), config.params)
-    names = {r["episode"]: (r["source_file"], r["demo"]) for r in eps.iter_rows(named=True)}
-    shards = ShardSet(store.path, "relabel", _shard_key(store, task, defs, signals, config))
-    resumed = shards.count()
-    plans = [(entry, plan_shards(store, entry, config.shard_episodes)) for entry in meta.files()]
-    todo = [(entry, sh) for entry, plan in plans for sh in plan if not shards.done(sh.id)]
-    done = eps.height - sum(len(sh.episodes) for _, sh in todo)
-    # one map over every file: the workers and their envs are built once per task, not once per file
-    from dtdata.engines import get_engine
+    local = config.engine == "local"
 
-    engine = get_engine(config.engine, workers=config.workers, address=config.address,  # usage errors first
-                        inherit=config.workers > 1)
-    if config.engine == "local":
+    def prepare(sources: list[FileEntry]) -> None:
         # build each env once here: workers forked from this process start with it (~3 s saved per worker)
         from dtdata.sim.replay import prewarm
 
-        for entry in {e.source: e for e, _ in todo}.values():
+        for entry in sources if local else []:
             try:
                 prewarm(task, meta.env_args(entry.source), signals, config.fidelity)
             except DtdataError as exc:
                 raise SimulationError(exc.message, file=entry.name, field=exc.field) from exc
-    shas = dict(eps.select("episode", "model_sha256").iter_rows())
-    results = _replay_all(store, task, todo, signals, config, engine, shas)
-    for entry, sh in todo:
-        try:
-            batch = [next(results) for _ in sh.episodes]
-        except DtdataError as exc:
-            file, demo = names.get(exc.episode, (entry.name, None)) if isinstance(exc.episode, int) \
-                else (entry.name, None)
-            raise SimulationError(exc.message, file=file, episode=demo, field=exc.field) from exc
-        shards.write(sh.id, *_shard_result(batch, defs, config.params))
-        done += len(sh.episodes)
-        if progress:
-            progress(f"relabel {task}", done, eps.height)
-    results.close()  # a worker pool shuts down here
-    if config.engine == "local":
-        from dtdata.sim.replay import release_workers
 
-        release_workers()  # the envs this process built: the merge and the writes need none of them
+    def finish() -> None:
+        from dtdata.sim import workers
+
+        if local:
+            workers.release()  # the envs this process built: the merge and the writes need none of them
+
+    job = runner.ReplayJob(
+        kind="relabel",
+        key=runner.shard_key(store, task, config.shard_episodes, defs=defs, signals=sorted(signals),
+                             params=[config.params.horizon, config.params.base], fidelity=config.fidelity),
+        per_episode=RP.replay_in_worker, args=(task, signals, config.fidelity),
+        shard_result=lambda batch, _sh: _shard_result(batch, defs, config.params),
+        shard_episodes=config.shard_episodes, engine=config.engine, workers=config.workers,
+        address=config.address, inherit=config.workers > 1, prepare=prepare, finish=finish,
+        error=SimulationError,
+    )
+    done = runner.replay_task(store, task, eps, job, progress)
     fidelity_rows: list[dict[str, Any]] = []
-    for entry, plan in plans:  # the aggregate step: in plan order, so deterministic
-        tables = [shards.read(sh.id) for sh in plan]
+    for entry, plan in done.plans:  # the aggregate step: in plan order, so deterministic
+        tables = [done.shards.read(sh.id) for sh in plan]
         fidelity_rows += [row for _, meta in tables for row in meta["fidelity"]]
         merged = pa.concat_tables([t for t, _ in tables])
         txn.set_step_columns(entry.part, {c: merged[c] for c in merged.column_names})
-    summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, names, resumed)
+    summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, done.names,
+                         done.resumed)
     txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
     # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
     txn.invalidate_quality(task)
     txn.set_rewards(task, defs)
     txn.set_replay(task, _provenance(signals))
-    return summary, shards
-
-
-def _shard_key(store: Store, task: str, defs: dict, signals: frozenset[str], config: RelabelConfig) -> dict:
-    """Everything a shard's contents depend on: change any of it and old shards are not reused."""
-    files = [(f.name, f.part, f.episodes, f.steps) for f in store.meta(task).files()]
-    return {"task": task, "defs": defs, "params": [config.params.horizon, config.params.base],
-            "signals": sorted(signals), "fidelity": config.fidelity, "files": files,
-            "shard_episodes": config.shard_episodes, "converted_at": store.converted_at}
-
-
-def plan_shards(store: Store, entry: FileEntry, size: int) -> list[Shard]:
-    out = []
-    for rg, group in enumerate(store.iter_part_row_groups(entry.part, [S.EPISODE])):
-        ids = group[S.EPISODE].to_numpy()
-        order = [int(ids[lo]) for lo, _ in episode_runs(ids)]
-        for k in range(0, len(order), size):
-            out.append(Shard(f"{Path(entry.part).stem}-{entry.source}-{rg}-{k // size}", entry.part, rg,
-                             tuple(order[k : k + size])))
-    return out
+    return summary, done.shards
 
 
 def _shard_result(results: list[EpisodeSignals], defs: dict, params: R.RewardParams) -> tuple[pa.Table, dict]:
@@ -219,90 +179,13 @@ def _shard_result(results: list[EpisodeSignals], defs: dict, params: R.RewardPar
     return pa.table(cols), {"fidelity": [{"episode": r.episode, **r.fidelity} for r in results]}
 
 
-def _check_inputs(store: Store, task: str, eps) -> None:
-    specs = store.column_specs(task)
-    for entry in store.meta(task).files():
-        for col, ds in ((S.STATE, "states"), (S.ACTION, "actions")):
-            if col not in specs or col not in store.part_columns(entry.part):
-                raise InputError("missing dataset: relabelling replays recorded states", file=entry.name, field=ds)
-    missing = eps.filter(eps["model_sha256"].is_null())
-    if missing.height:
-        row = missing.row(0, named=True)
-        raise InputError("missing attribute: relabelling needs the recorded model", file=row["source_file"],
-                         episode=row["demo"], field="model_file")
-
-
-def shard_inputs(store: Store, task: str, shards: list[Shard],
-                  shas: dict[int, str]) -> Iterator[tuple[Shard, EpisodeInput]]:
-    """The episodes of the shards in order, each row group read once, with only the columns replay needs."""
-    specs = store.column_specs(task)
-    cached: tuple[tuple[str, int], dict[str, np.ndarray], np.ndarray] | None = None
-    for sh in shards:
-        if cached is None or cached[0] != (sh.part, sh.row_group):
-            cached = ((sh.part, sh.row_group), *_read_group(store, sh, specs))
-        _, arrays, ids = cached
-        models = store.model_xmls(task, (shas[e] for e in sh.episodes))
-        for ep in sh.episodes:
-            lo, hi = np.searchsorted(ids, ep, "left"), np.searchsorted(ids, ep, "right")
-            yield sh, EpisodeInput(
-                episode=ep,
-                model_xml=models[shas[ep]],
-                states=arrays[S.STATE][lo:hi].astype(np.float64, copy=False),
-                actions=arrays[S.ACTION][lo:hi],
-                recorded_obs={k: arrays[f"obs.{k}"][lo:hi] for k in FIDELITY_KEYS if f"obs.{k}" in arrays},
-                recorded_reward=arrays[S.REWARD][lo:hi] if S.REWARD in arrays else None,
-                recorded_done=arrays[S.DONE][lo:hi] if S.DONE in arrays else None,
-            )
-
-
-def _read_group(store: Store, sh: Shard, specs: dict[str, S.ColumnSpec]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    want = [S.STATE, S.ACTION, *(f"obs.{k}" for k in FIDELITY_KEYS), S.REWARD, S.DONE]
-    group = store.read_row_group(sh.part, sh.row_group, want)
-    cols = group.column_names[1:]
-    return {c: column_to_numpy(group[c], specs[c].shape) for c in cols}, group[S.EPISODE].to_numpy()
-
-
-def _replay_all(store: Store, task: str, todo: list[tuple[FileEntry, Shard]], signals: frozenset[str],
-                config: RelabelConfig, engine: Any, shas: dict[int, str]) -> Iterator[EpisodeSignals]:
-    from dtdata.sim import replay as RP
-
-    meta = store.meta(task)
-    env_of = {sh.id: meta.env_args(entry.source) for entry, sh in todo}
-    inputs = shard_inputs(store, task, [sh for _, sh in todo], shas)
-    size = batch_episodes(sum(len(sh.episodes) for _, sh in todo), config.workers)
-    batches = ((env_of[sh_id], batch) for sh_id, group in groupby(inputs, lambda x: x[0].id)
-               for batch in batched((ep for _, ep in group), size))
-    # passed to the workers, not looked up there: a replacement set in this process (the tests' fault
-    # injection) reaches spawned and Ray workers too, by its own name
-    per_episode = RP.replay_in_worker
-    for batch in engine.map(RP.replay_batch, batches, args=(per_episode, task, signals, config.fidelity)):
-        yield from batch
-
-
-def batched(items: Iterable[T], size: int) -> Iterator[list[T]]:
-    it = iter(items)
-    while batch := list(islice(it, size)):
-        yield batch
-
-
-def batch_episodes(episodes: int, workers: int) -> int:
-    """Episodes per pool task (within one shard): at most MAX_BATCH, and at least 8 tasks per worker.
-
-    One task per episode spends the pool's per-task costs (pickling, queues, futures) in this process, on a
-    core the workers need; one task per 64-episode shard leaves a worker idle while the other runs the last
-    shard (300 episodes are 5 shards: 3 for one worker, 2 for the other). Small tasks keep the workers
-    finishing together.
-    """
-    return max(1, min(MAX_BATCH, episodes // (8 * max(1, workers))))
-
-
 def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:
     keys = sorted({k for r in rows for k in r if k != "episode"})
     cols: dict[str, Any] = {"episode": pa.array([r["episode"] for r in rows], pa.int64())}
     for k in keys:
-        cols[FIDELITY_PREFIX + k] = pa.array([r.get(k) for r in rows])
+        cols[S.FIDELITY_PREFIX + k] = pa.array([r.get(k) for r in rows])
     errs = [max((v for k, v in r.items() if k.startswith("obs_err.")), default=0.0) for r in rows]
-    cols[FIDELITY_PREFIX + "diverged"] = pa.array([e > DIVERGED_TOL for e in errs])
+    cols[S.FIDELITY_PREFIX + "diverged"] = pa.array([e > DIVERGED_TOL for e in errs])
     return pa.table(cols)
 
 

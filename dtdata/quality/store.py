@@ -107,6 +107,32 @@ def returns_are_current(meta: TaskMeta, episode_columns: list[str], reward: str)
     return S.return_column(reward) in episode_columns and meta.quality_is_current(reward)
 
 
+# --- selections -------------------------------------------------------------------------------------------
+
+
+def known_selections(store: Store, task: str, episodes: Any) -> list[str]:
+    """Selection names and robomimic filter keys usable with --select."""
+    keys = set(episodes[Q.FILTER_KEYS].explode().drop_nulls().unique().to_list())
+    return sorted(keys | set(store.meta(task).selections))
+
+
+def chosen_episodes(store: Store, task: str, *, select: str | None = None, where: Any = None,
+                    source: str | None = None, file: str | None = None) -> pl.DataFrame:
+    """The episodes rows an export takes: a selection or filter key, a `--where`, one source, one file."""
+    episodes = store.episodes(task)
+    if select is not None and select not in known_selections(store, task, episodes):
+        names = ", ".join(known_selections(store, task, episodes)) or "none"
+        raise ConfigError(f"--select: no selection or filter key {select!r} in task {task!r} (known: {names})")
+    masks = (select,) if select is not None else ()
+    sources = (source,) if source is not None else None
+    chosen = Q.filter_episodes(episodes, where, masks, sources)
+    if file is not None:
+        chosen = chosen.filter(chosen["source_file"] == file)
+    if chosen.height == 0:
+        raise ConfigError(f"no episode of task {task!r} matches the export's --select/--where/--source/--file")
+    return chosen
+
+
 # --- scores (`quality.<name>`) --------------------------------------------------------------------------------
 
 #: `--score` values beyond the names: every score the store can give; those but the learned one

@@ -78,6 +78,7 @@ def returns_fields(name: str) -> list[pa.Field]:
 RETURN_PREFIX = "return."
 PERCENTILE_PREFIX = "percentile."
 SCORE_PREFIX = "quality."  # per-episode quality scores (dtdata.quality.scores)
+FIDELITY_PREFIX = "fidelity."  # per-episode replay-vs-recording checks (relabel), `fidelity.<check>`
 SUCCESS_STEP = "success_step"  # episodes column: the first step of success (quality)
 
 

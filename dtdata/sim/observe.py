@@ -25,6 +25,7 @@ import numpy as np
 
 from dtdata.errors import DtdataError, SimulationError
 from dtdata.sim import env as E
+from dtdata.sim import workers
 from dtdata.sim.models import ModelPatcher
 
 log = logging.getLogger(__name__)
@@ -172,23 +173,13 @@ def _stack(rows: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.stack([r[k] for r in rows]) for k in rows[0]} if rows else {}
 
 
-# --- process-pool entry points (one Observer per worker process, built on first use) ---
-
-_WORKER: dict[str, Observer] = {}
-
-
-def _worker_key(env_args: dict[str, Any], request: ObsRequest) -> str:
-    import json
-
-    return json.dumps([env_args, request.__dict__], sort_keys=True, default=str)
+# --- process-pool entry points (one Observer per worker process and env_args, built on first use) ---
 
 
 def prewarm(env_args: dict[str, Any], request: ObsRequest) -> Observer:
     """The Observer observe_in_worker will use, built in this process (a forked worker inherits it)."""
-    key = _worker_key(env_args, request)
-    if key not in _WORKER:
-        _WORKER[key] = Observer(env_args, request)
-    return _WORKER[key]
+    return workers.get("observe", [env_args, request.__dict__], lambda: Observer(env_args, request),
+                       close=lambda o: o.env.close())
 
 
 def observe_in_worker(request: ObsRequest, item: tuple[dict[str, Any], EpisodeStates]) -> EpisodeObs:

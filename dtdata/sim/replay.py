@@ -13,7 +13,6 @@ instead of a full compile and env reset; only the observations that fidelity com
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +21,7 @@ import numpy as np
 from dtdata.errors import DtdataError, SimulationError
 from dtdata.sim import env as E
 from dtdata.sim import fast_signals as FS
+from dtdata.sim import workers
 from dtdata.sim.models import ModelPatcher
 
 log = logging.getLogger(__name__)
@@ -183,43 +183,13 @@ def classify_obs(err: dict[str, dict[str, float]], tol: float = OBS_TOL) -> dict
     return out
 
 
-# --- process-pool entry points (one Replayer per worker process, built on first use) ---
-
-_WORKER: dict[str, Replayer] = {}
+# --- process-pool entry points (one Replayer per worker process and env_args, built on first use) ---
 
 
-def _worker_key(task: str, env_args: dict[str, Any], signals: frozenset[str], fidelity: bool) -> str:
-    import json
-
-    return json.dumps([task, env_args, sorted(signals), fidelity], sort_keys=True, default=str)
-
-
-def prewarm(task: str, env_args: dict[str, Any], signals: frozenset[str], fidelity: bool) -> None:
-    """Build the Replayer replay_in_worker will use, in this process (forked workers inherit it)."""
-    key = _worker_key(task, env_args, signals, fidelity)
-    if key not in _WORKER:
-        _WORKER[key] = Replayer(env_args, task, signals, fidelity=fidelity)
-
-
-def release_workers() -> None:
-    """Close this process's Replayers and hand back what their envs, compiled models and MuJoCo's mesh cache
-    held: for the writes that follow the replay, which need none of it."""
-    from dtdata.sim import memory
-
-    for replayer in _WORKER.values():
-        replayer.env.close()
-    _WORKER.clear()
-    E.clear_model_cache()
-    memory.clear_mesh_cache()
-    memory.release()
-
-
-def replay_batch(per_episode: Callable[..., EpisodeSignals], task: str, signals: frozenset[str], fidelity: bool,
-                 item: tuple[dict[str, Any], list[EpisodeInput]]) -> list[EpisodeSignals]:
-    """Consecutive episodes of one env_args (a shard or part of one), each through `per_episode`
-    (replay_in_worker), in one call: one pool task for several episodes."""
-    env_args, eps = item
-    return [per_episode(task, signals, fidelity, (env_args, ep)) for ep in eps]
+def prewarm(task: str, env_args: dict[str, Any], signals: frozenset[str], fidelity: bool) -> Replayer:
+    """The Replayer replay_in_worker will use, built in this process (forked workers inherit it)."""
+    return workers.get("replay", [task, env_args, sorted(signals), fidelity],
+                       lambda: Replayer(env_args, task, signals, fidelity=fidelity), close=lambda r: r.env.close())
 
 
 def replay_in_worker(task: str, signals: frozenset[str], fidelity: bool,
@@ -227,7 +197,6 @@ def replay_in_worker(task: str, signals: frozenset[str], fidelity: bool,
     """One episode, in a worker that keeps one Replayer per env_args (sources of a task may differ)."""
     env_args, ep = item
     try:
-        prewarm(task, env_args, signals, fidelity)
-        return _WORKER[_worker_key(task, env_args, signals, fidelity)].replay(ep)
+        return prewarm(task, env_args, signals, fidelity).replay(ep)
     except DtdataError as exc:
         raise type(exc)(exc.message, file=exc.file, episode=ep.episode, field=exc.field) from exc

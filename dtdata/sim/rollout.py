@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from dtdata import rewards as R
+from dtdata.sim import workers
 
 log = logging.getLogger(__name__)
 
@@ -86,9 +87,6 @@ class EpisodeRollout:
     def row(self) -> dict[str, Any]:
         return {"seed": self.seed, "success": self.succeeded, "success_step": self.success_step,
                 "length": self.length, "return": self.ret, "target_return": self.target_return}
-
-
-_WORKER: dict[str, Any] = {}  # "policy" -> (key, policy, meta); "envs" -> (key, [env, ...])
 
 
 def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> list[EpisodeRollout]:
@@ -229,29 +227,19 @@ def _step(env: Any, ep: EpisodeRollout, action: np.ndarray, obs_mode: str) -> di
 
 
 def _policy(checkpoint: str, device: str) -> tuple[Any, Any]:
+    """The checkpoint's policy and its metadata, loaded once per worker (again if the file changes)."""
     from dtdata.learn.trainer import load_policy
 
-    key = f"{checkpoint}:{os.stat(checkpoint).st_mtime_ns}:{device}"
-    cached = _WORKER.get("policy")
-    if cached is None or cached[0] != key:
-        policy, meta = load_policy(checkpoint, device=device)
-        _WORKER["policy"] = cached = (key, policy, meta)
-    return cached[1], cached[2]
+    key = [checkpoint, os.stat(checkpoint).st_mtime_ns, device]
+    return workers.get("policy", key, lambda: load_policy(checkpoint, device=device), only=True)
 
 
 def _envs(env_args: dict[str, Any], n: int) -> list[Any]:
     """n envs of `env_args` with reward shaping on, kept between calls."""
-    import json
-
     from dtdata.sim import env as E
 
-    key = json.dumps(env_args, sort_keys=True, default=str)
-    cached = _WORKER.get("envs")
-    if cached is None or cached[0] != key:
-        for env in cached[1] if cached else []:
-            env.close()
-        _WORKER["envs"] = cached = (key, [])
-    envs = cached[1]
+    envs: list[Any] = workers.get("rollout-envs", env_args, list, close=lambda es: [e.close() for e in es],
+                                  only=True)
     if len(envs) < n:
         from dtdata.sim import memory
 

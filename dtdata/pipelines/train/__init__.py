@@ -11,7 +11,7 @@ added on the last step), then `eval.json` and `rollouts/` from `dtdata evaluate`
 
 Beside it: `config` (TrainPipelineConfig and its checks), `stages` (each stage reused or run, and logged), and
 the loaders of the training data: `training_data` (windows of one store), `mixing_data` (`--mix`), `prompt_data`
-(`--prompt`) and `transitions_data` (transitions for Q-learners, through dtdata.api).
+(`--prompt`).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 mixed samplers of DT windows or n-step transitions over them (learn/mixing.py), optionally prioritised by an
 episodes or steps column.
 
-A source is given as a selection (`dtdata.api.Selection`: some episodes of one store's task). Every source of
+A source is given as a selection (`dtdata.dataset.Selection`: some episodes of one store's task). Every source of
 one mix must offer the same obs keys and reward; windows share one state normaliser and RTG scale, computed
 over all of the mix's steps.
 """
@@ -32,7 +32,7 @@ class MixPart:
     """One source of a mix: a name, a selection of episodes, its share of every batch."""
 
     name: str
-    selection: Any  # dtdata.api.Selection
+    selection: Any  # dtdata.dataset.Selection
     ratio: float
 
 
@@ -60,7 +60,7 @@ def parse_mix(text: str) -> list[tuple[str, float]]:
 def resolve(name: str, demos: Any) -> Any:
     """A --mix source name as a selection: `demos` (the training data), a store folder or a run folder (its
     rollouts store), optionally `#MASK`, or a source or filter key of the training data's store."""
-    from dtdata.api import open_store
+    from dtdata.dataset import open_store
     from dtdata.io.runs import ROLLOUTS_DIR
 
     if name == DEMOS:
@@ -186,7 +186,7 @@ def window_mix(store: Any, task: str, spec: Any, mix: Sequence[tuple[str, float]
                alpha: float) -> tuple[M.WindowMix, list[dict[str, Any]]]:
     """`dtdata train --mix`: the WindowMix of the named sources (`demos` = the episodes `spec` chooses) and
     what run.json records of each (name, store, task, episodes, steps, ratio)."""
-    from dtdata.api import Selection
+    from dtdata.dataset import Selection
     from dtdata.pipelines.train.training_data import choose_episodes
 
     demos = Selection(store, task, choose_episodes(store, task, spec))

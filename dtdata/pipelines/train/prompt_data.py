@@ -49,7 +49,7 @@ def pool(demos: Any, name: str, k: int, reward: str, obs_keys: Sequence[str]) ->
 
 def training_pool(store: Any, task: str, spec: Any, name: str | None, k: int, state_dim: int) -> PromptData:
     """`dtdata train --prompt K [--prompt-from SRC]`: the pool, SRC defaulting to the training data."""
-    from dtdata.api import Selection
+    from dtdata.dataset import Selection
     from dtdata.pipelines.train.training_data import choose_episodes
 
     demos = Selection(store, task, choose_episodes(store, task, spec))
@@ -64,7 +64,7 @@ def recorded_pool(record: dict[str, Any]) -> Any:
     """The selection a run's prompt record names (its store's episodes with those ids)."""
     import polars as pl
 
-    from dtdata.api import Selection
+    from dtdata.dataset import Selection
     from dtdata.io.store import Store
 
     store = Store.open(record["store"])

@@ -19,6 +19,7 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
 from dtdata.quality import episodes as Q
+from dtdata.quality import store as quality_store
 
 log = logging.getLogger(__name__)
 
@@ -66,12 +67,6 @@ class TrainingData:
         }
 
 
-def known_selections(store: Store, task: str, episodes: Any) -> list[str]:
-    """Selection names and robomimic filter keys usable with --select."""
-    keys = set(episodes[Q.FILTER_KEYS].explode().drop_nulls().unique().to_list())
-    return sorted(keys | set(store.meta(task).selections))
-
-
 def choose_episodes(store: Store, task: str, spec: DataSpec) -> Any:
     """The episodes table rows the run trains on (polars), in episode order."""
     episodes = store.episodes(task)
@@ -80,8 +75,8 @@ def choose_episodes(store: Store, task: str, spec: DataSpec) -> Any:
         missing = [s for s in spec.sources if s not in have]
         if missing:
             raise ConfigError(f"--sources: task {task!r} has no source {missing[0]!r} (sources: {', '.join(have)})")
-    if spec.select is not None and spec.select not in known_selections(store, task, episodes):
-        names = ", ".join(known_selections(store, task, episodes)) or "none"
+    if spec.select is not None and spec.select not in quality_store.known_selections(store, task, episodes):
+        names = ", ".join(quality_store.known_selections(store, task, episodes)) or "none"
         raise ConfigError(f"--select: no selection or filter key {spec.select!r} in task {task!r} (known: {names}); "
                           f"make one with `dtdata select {store.path} --top 10%` or use --top")
     masks = (spec.select,) if spec.select is not None else ()
