@@ -31,7 +31,22 @@ PENDING_PART = "pending-"  # a steps part staged before its final name is known 
 
 
 class Conflict(Exception):
-    """What changed on both sides (or under something read): a manifest key, a file, an episodes column."""
+    """What changed on both sides (or under something read): a manifest key, a file, an episodes column; `task`
+    is the task it is in (None for a store-wide key)."""
+
+    def __init__(self, what: str, task: str | None = None) -> None:
+        super().__init__(what)
+        self.what = what
+        self.task = task
+
+
+@dataclass(frozen=True)
+class TaskBase:
+    """What a transaction staged a task folder from: each committed file's (size, mtime) when it was linked in,
+    and a link to the episodes table then (None for a task the transaction created)."""
+
+    index: dict[str, tuple[int, int]]
+    episodes: Path | None
 
 
 @dataclass
@@ -51,19 +66,17 @@ def rebase_transaction(txn: Any, theirs: dict[str, Any]) -> dict[str, Any]:
     try:
         final = merge_manifest(txn.base, txn.manifest, theirs)
     except Conflict as exc:
-        task = str(exc).split(".")[1] if str(exc).startswith("tasks.") else None
-        raise _conflict(txn, theirs, str(exc), task) from None
+        raise _conflict(txn, theirs, exc.what, exc.task) from None
     for task in sorted(txn.touched):
         was = txn.base.get("tasks", {}).get(task, {})
         now = theirs.get("tasks", {}).get(task, {})
         if task in theirs.get("tasks", {}) and (now.get("version", 0), now.get("dir")) != (
                 was.get("version", 0), was.get("dir")):
-            base_eps = txn._base_episodes(task)
             try:
-                rebase_task(txn.staging / task, C.task_dir(txn.store.path, theirs, task), txn._base_index[task],
-                            base_eps if base_eps.exists() else None, txn.read.get(task, Reads()))
+                rebase_task(txn.staging / task, C.task_dir(txn.store.path, theirs, task), txn.base_of(task),
+                            txn.read.get(task, Reads()))
             except Conflict as exc:
-                raise _conflict(txn, theirs, f"{task}/{exc}", task) from None
+                raise _conflict(txn, theirs, f"{task}/{exc.what}", task) from None
         _name_pending_parts(txn.staging, task, final["tasks"][task])
         version = max(was.get("version", 0), now.get("version", 0)) + 1
         C.record_commit(final["tasks"][task], version, txn.command, f"{task}-{txn.id}")
@@ -119,7 +132,7 @@ def _merge(b: Any, o: Any, t: Any, path: tuple[str, ...], rules: bool = True) ->
             if v is not _MISSING:
                 out[k] = v
         return out
-    raise Conflict(".".join(path))
+    raise Conflict(".".join(path), path[1] if len(path) > 1 and path[0] == "tasks" else None)
 
 
 def _rule_key(path: tuple[str, ...]) -> tuple[str, ...]:
@@ -169,14 +182,13 @@ def index(folder: Path) -> dict[str, tuple[int, int]]:
             if p.is_file() and not p.name.startswith(".")}
 
 
-def rebase_task(ours: Path, theirs: Path, base_index: dict[str, tuple[int, int]], base_episodes: Path | None,
-                reads: Reads) -> None:
+def rebase_task(ours: Path, theirs: Path, base: TaskBase, reads: Reads) -> None:
     """Make the staged task folder `ours` hold our changes on top of `theirs`, or raise Conflict."""
     their_index = index(theirs)
     our_index = index(ours)
     both: list[str] = []
-    for rel in sorted(set(base_index) | set(their_index) | set(our_index)):
-        b, o, t = base_index.get(rel), our_index.get(rel), their_index.get(rel)
+    for rel in sorted(set(base.index) | set(their_index) | set(our_index)):
+        b, o, t = base.index.get(rel), our_index.get(rel), their_index.get(rel)
         if t == b:
             continue
         if rel in reads.files:
@@ -192,11 +204,11 @@ def rebase_task(ours: Path, theirs: Path, base_index: dict[str, tuple[int, int]]
             raise Conflict(rel)
     their_eps = theirs / S.EPISODES_FILE
     if S.EPISODES_FILE in both:
-        merged = merge_episodes(_table(base_episodes), pq.read_table(ours / S.EPISODES_FILE),
+        merged = merge_episodes(_table(base.episodes), pq.read_table(ours / S.EPISODES_FILE),
                                 pq.read_table(their_eps), reads)
         _write(merged, ours / S.EPISODES_FILE)
-    elif (reads.rows or reads.columns) and their_index.get(S.EPISODES_FILE) != base_index.get(S.EPISODES_FILE):
-        b, t = _table(base_episodes), _table(their_eps)
+    elif (reads.rows or reads.columns) and their_index.get(S.EPISODES_FILE) != base.index.get(S.EPISODES_FILE):
+        b, t = _table(base.episodes), _table(their_eps)
         _check_reads(b, t, reads)
     if S.MODELS_FILE in both:
         _merge_models(ours, theirs)

@@ -311,6 +311,11 @@ class Transaction(ManifestEdits):
     def _base_episodes(self, task: str) -> Path:
         return self.staging / f".base-{task}-{S.EPISODES_FILE}"
 
+    def base_of(self, task: str) -> RB.TaskBase:
+        """What this transaction staged `task` from (a task it touched), for re-basing it at commit."""
+        episodes = self._base_episodes(task)
+        return RB.TaskBase(self._base_index[task], episodes if episodes.exists() else None)
+
     def path_for(self, rel: str) -> Path:
         """A staged path to write to. An existing (hard-linked) file there is unlinked first, never truncated."""
         task = rel.split("/", 1)[0]
