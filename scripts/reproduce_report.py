@@ -108,10 +108,11 @@ def figure(task: dict[str, Any], path: Path) -> Path | None:
             ax.plot(r["seed"][0], y, "x", ms=8, mew=2, color="#d62728")
     ax.set_yticks(range(len(rows)), [r["label"] for r in rows], fontsize=8)
     ax.set_xlim(0, 100)
-    ax.set_xlabel("success % (bar: mean of the seeds, line: 95% CI, dots: seeds, red x: the seed project's)")
+    ax.set_xlabel("success %\n(bar: mean of the seeds, line: 95% CI, dots: each seed, red x: the seed project's)",
+                  fontsize=8)
     ax.set_title(f"{task['task'].capitalize()}-All, generated at robomimic's tier proportions", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the long labels stay inside the picture
     plt.close(fig)
     return path
 
