@@ -83,7 +83,7 @@ class Dataset:
         task: str | None = None,
         top: str | float | None = None,
         by: str = "trajectories",
-        reward: str = "semi-sparse",
+        reward: str = S.DEFAULT_REWARD,
         score: str | None = None,
     ) -> Selection:
         """Episodes of one task passing every filter, then (with `top`) the best share of them by return.
@@ -165,7 +165,7 @@ class Selection:
         specs = self.store.column_specs(self.task)
         return {c: column_to_numpy(table.column(c), specs[c].shape if c in specs else None) for c in columns}
 
-    def transitions(self, reward: str = "semi-sparse", obs_keys: Sequence[str] = S.DEFAULT_OBS_KEYS):
+    def transitions(self, reward: str = S.DEFAULT_REWARD, obs_keys: Sequence[str] = S.DEFAULT_OBS_KEYS):
         """The selected episodes as n-step transitions for a Q-learner (`dtdata returns` computes the targets):
         a `dtdata.learn.transitions.TransitionArrays`; `TransitionSampler(arrays).sample(B)` gives
         (obs, action, ret, next_obs, discount) batches."""

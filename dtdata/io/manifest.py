@@ -30,7 +30,7 @@ RETURNS_KEY = "returns"
 #: per task: quality score -> the definition its `quality.<name>` column was computed with
 SCORES_KEY = "quality_scores"
 #: the `basis.quality` of a selection is compared whole: None when a selection ranked by nothing
-RECORDED = "recorded"  # the recorded reward column, as a quality reward
+RECORDED = S.RECORDED
 
 
 def new_manifest() -> dict[str, Any]:

@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 import torch
 
 from dtdata.io.atomic import atomic_path
+from dtdata.io.runs import CHECKPOINT, METRICS
 from dtdata.learn import distributed
 from dtdata.learn.mixing import MixedWindowSampler, WindowMix
 from dtdata.learn.model import ModelConfig, Policy
@@ -37,8 +38,8 @@ from dtdata.learn.windows import EpisodeArrays, Normalizer, WindowSampler, episo
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "checkpoint.pt"
-METRICS_NAME = "metrics.parquet"
+CHECKPOINT_NAME = CHECKPOINT  # the run folder's names: dtdata.io.runs
+METRICS_NAME = METRICS
 CHECKPOINT_FORMAT = 1
 METRICS_SCHEMA = pa.schema(
     [("step", pa.int64()), ("loss", pa.float64()), ("lr", pa.float64()), ("elapsed_s", pa.float64())]

@@ -101,7 +101,7 @@ def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
         features[SUCCESS] = lr.Feature("bool", (1,), None)
     for col in cameras:
         features[IMAGE_PREFIX + _camera(col)] = lr.Feature("image", tuple(specs[col].shape), ["height", "width", "channels"])
-    return {"episodes": episodes, "state_keys": tuple(keys), "reward": config.reward or "recorded",
+    return {"episodes": episodes, "state_keys": tuple(keys), "reward": config.reward or S.RECORDED,
             "reward_col": reward_col, "cameras": tuple(_camera(c) for c in cameras), "camera_cols": cameras,
             "features": features, "env_name": meta.env_name, "env_args": meta.env_args()}
 

@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 #: the Minari release whose layout and metadata this writes (its `supported_dataset_versions` name it)
 MINARI_VERSION = "0.5.4"
 DATA_DIR, DATA_FILE, METADATA_FILE = "data", "main_data.hdf5", "metadata.json"
-DEFAULT_REWARD = "semi-sparse"
+DEFAULT_REWARD = S.DEFAULT_REWARD
 #: Minari's dataset id syntax, `(namespace/)name-v(version)`, the version required (minari_dataset.py)
 DATASET_ID_RE = re.compile(r"^(?:(?P<namespace>[-_\w][-_\w/]*[-_\w]+)/)?(?P<dataset>[-_\w]+?)-v(?P<version>\d+)$")
 #: dtdata episode columns kept as Minari episode metadata (besides every return.* and percentile.*)

@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_FILE = "inspect.rrd"  # written inside the inspected folder when no --save is given
 #: rewards whose percentile colours the episodes, in order of preference
-COLOR_PREFERENCE = ("semi-sparse", "dense", "sparse", Q.RECORDED)
+COLOR_PREFERENCE = (S.DEFAULT_REWARD, "dense", "sparse", S.RECORDED)
 ELAPSED = "elapsed_s"
 
 

@@ -30,7 +30,7 @@ class SelectConfig:
     store: Path
     top: float | None = None  # share of the candidate episodes (or steps), in (0, 1]; None: every candidate
     by: str = "trajectories"  # a key of quality.TOP_BY
-    reward: str = "semi-sparse"  # the return ranked by ("recorded" = the recorded reward column)
+    reward: str = S.DEFAULT_REWARD  # the return ranked by ("recorded" = the recorded reward column)
     name: str | None = None  # None: top10 / top10-steps from --top
     where: str | None = None  # an expression over episode columns (quality.parse_where)
     sources: tuple[str, ...] | None = None
@@ -168,7 +168,7 @@ def stale_reason(meta: TaskMeta, name: str) -> str | None:
 def config_of(store: Path, name: str, record: SelectionRecord, task: str) -> SelectConfig:
     """The select run that made a recorded selection (to make it again)."""
     return SelectConfig(store, top=record.top, by=record.by or "trajectories",
-                        reward=record.reward or "semi-sparse", name=name, where=record.where,
+                        reward=record.reward or S.DEFAULT_REWARD, name=name, where=record.where,
                         sources=record.sources or None, masks=record.masks, task=task, score=record.score)
 
 

@@ -18,7 +18,7 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError
 
 #: `--reward recorded` ranks by the reward column as recorded in the source file
-RECORDED = "recorded"
+RECORDED = S.RECORDED
 SOURCE = "source"
 LENGTH = "length"
 FILTER_KEYS = "filter_keys"

@@ -179,6 +179,11 @@ def task_of(env_name: str) -> str:
 # --- domain constants ----------------------------------------------------------------------------------
 
 #: robomimic's low-dim observation for the single-arm tasks (its bc_rnn low_dim configs)
+#: the reward every command ranks, trains and exports by unless told (the seed project's semi-sparse one)
+DEFAULT_REWARD = "semi-sparse"
+#: the recorded reward column, named as a reward (`dtdata quality --reward recorded`)
+RECORDED = "recorded"
+
 DEFAULT_OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 #: robomimic's rollout horizons per source (its Lift and Can configs); unknown sources get the longest
 SOURCE_HORIZONS = {"ph": 400, "mh": 500, "mg": 400}

@@ -32,7 +32,7 @@ OBS = "/obs"  # camera observations as recorded in the store
 META = "/meta"
 TRAIN = "/train"
 
-RECORDED = "recorded"
+RECORDED = S.RECORDED
 ACTION_NAMES = ("dx", "dy", "dz", "dax", "day", "daz", "gripper")
 EEF_COLUMN = "obs.robot0_eef_pos"
 OBJECT_COLUMN = "obs.object"  # its first three values are the object's position (Lift: the cube)

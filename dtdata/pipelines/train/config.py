@@ -31,7 +31,7 @@ class TrainPipelineConfig:
     size: str = "small"
     dropout: float = 0.1
     prev_action: bool | None = None  # None: the model's own (no model but bc-action takes the previous action)
-    reward: str = "semi-sparse"
+    reward: str = S.DEFAULT_REWARD
     select: str | None = None  # a selection or filter key to train on (%BC)
     top: float | None = None  # make a top-X selection first (a fraction in (0, 1]) and train on it
     top_by: str = "trajectories"

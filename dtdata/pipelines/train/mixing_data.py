@@ -131,7 +131,7 @@ def _check_columns(selection: Any, columns: Sequence[str], obs_keys: Sequence[st
             raise StoreError(f"has no steps column {c!r} (needed by every source of the mix)", file=where, field=c)
 
 
-def mix_windows(parts: Sequence[MixPart], *, context: int, reward: str = "semi-sparse",
+def mix_windows(parts: Sequence[MixPart], *, context: int, reward: str = S.DEFAULT_REWARD,
                 obs_keys: Sequence[str] = S.DEFAULT_OBS_KEYS, priority: str | None = None, alpha: float = 0.6,
                 beta: float = 0.4, seed: int = 0, rtg_scale: float | None = None) -> tuple[M.MixedSampler, Any, float]:
     """A MixedSampler of DT windows over the parts, with the normaliser and RTG scale it shares:
@@ -147,7 +147,7 @@ def mix_windows(parts: Sequence[MixPart], *, context: int, reward: str = "semi-s
     return _sampler(parts, items, priority, alpha, beta, seed), normalizer, rtg_scale
 
 
-def mix_transitions(parts: Sequence[MixPart], *, reward: str = "semi-sparse",
+def mix_transitions(parts: Sequence[MixPart], *, reward: str = S.DEFAULT_REWARD,
                     obs_keys: Sequence[str] = S.DEFAULT_OBS_KEYS, priority: str | None = None, alpha: float = 0.6,
                     beta: float = 0.4, seed: int = 0, normalize: bool = False) -> M.MixedSampler:
     """A MixedSampler of n-step transitions (`dtdata returns` first) over the parts; obs normalised with the
