@@ -29,7 +29,7 @@ ALLOWED: dict[str, set[str]] = {
     "viz": {"schemas", "errors", "progress", "io", "sim"},
     "dataset": {"schemas", "errors", "io", "quality", "learn"},
 }
-ALLOWED["pipelines"] = set(ALLOWED) | {"runner", "viz", "dataset"}  # everything above
+ALLOWED["pipelines"] = set(ALLOWED)  # everything above
 ALLOWED["api"] = {"dataset", "pipelines"}
 ALLOWED["cli"] = set(ALLOWED) - {"api"}
 

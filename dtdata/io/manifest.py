@@ -30,7 +30,6 @@ RETURNS_KEY = "returns"
 #: per task: quality score -> the definition its `quality.<name>` column was computed with
 SCORES_KEY = "quality_scores"
 #: the `basis.quality` of a selection is compared whole: None when a selection ranked by nothing
-RECORDED = S.RECORDED
 
 
 def new_manifest() -> dict[str, Any]:
@@ -162,7 +161,7 @@ class TaskMeta:
 
     def reward_parameters(self, reward: str) -> dict[str, Any]:
         """What a reward's quality columns depend on: its definition, or the recorded column itself."""
-        return {"column": S.REWARD} if reward == RECORDED else dict(self._d["rewards"].get(reward, {}))
+        return {"column": S.REWARD} if reward == S.RECORDED else dict(self._d["rewards"].get(reward, {}))
 
     @property
     def quality(self) -> dict[str, dict[str, Any]]:

@@ -38,8 +38,6 @@ from dtdata.learn.windows import EpisodeArrays, Normalizer, WindowSampler, episo
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = CHECKPOINT  # the run folder's names: dtdata.io.runs
-METRICS_NAME = METRICS
 CHECKPOINT_FORMAT = 1
 METRICS_SCHEMA = pa.schema(
     [("step", pa.int64()), ("loss", pa.float64()), ("lr", pa.float64()), ("elapsed_s", pa.float64())]
@@ -256,7 +254,7 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     normalizer = Normalizer.from_data(data.states)
     target = target_return_stats(data)
-    checkpoint_path, metrics_path = out_dir / CHECKPOINT_NAME, out_dir / METRICS_NAME
+    checkpoint_path, metrics_path = out_dir / CHECKPOINT, out_dir / METRICS
     with distributed.process_group(device) as world, _reproducible(cfg.seed, device):
         seed = cfg.seed + world.rank
         sampler = WindowSampler(data, model_config.context, rtg_scale, normalizer, seed=seed) if mix is None \

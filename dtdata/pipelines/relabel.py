@@ -131,11 +131,11 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
 
     def prepare(sources: list[FileEntry]) -> None:
         # build each env once here: workers forked from this process start with it (~3 s saved per worker)
-        from dtdata.sim.replay import prewarm
-
-        for entry in sources if local else []:
+        if not local:
+            return
+        for entry in sources:
             try:
-                prewarm(task, meta.env_args(entry.source), signals, config.fidelity)
+                RP.prewarm(task, meta.env_args(entry.source), signals, config.fidelity)
             except DtdataError as exc:
                 raise SimulationError(exc.message, file=entry.name, field=exc.field) from exc
 

@@ -18,17 +18,11 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError
 
 #: `--reward recorded` ranks by the reward column as recorded in the source file
-RECORDED = S.RECORDED
 SOURCE = "source"
 LENGTH = "length"
 FILTER_KEYS = "filter_keys"
 SUCCESS_STEP = S.SUCCESS_STEP
 STEPS_SEEN = "steps_seen"  # steps counted per episode while aggregating; checked against `length`
-
-
-def steps_reward_column(reward: str) -> str:
-    """The steps column a reward's return sums: `reward` as recorded, else `reward.<name>`."""
-    return S.REWARD if reward == RECORDED else S.reward_column(reward)
 
 
 # --- returns and percentiles -------------------------------------------------------------------------------
@@ -40,7 +34,7 @@ def episode_stats(steps: pl.DataFrame, rewards: Sequence[str], *, success: bool)
     Partial results (one per row group) combine exactly with `combine_stats`, so no part is read whole.
     """
     aggs = [pl.len().cast(pl.Int64).alias(STEPS_SEEN)]
-    aggs += [pl.col(steps_reward_column(r)).cast(pl.Float64).sum().alias(S.return_column(r)) for r in rewards]
+    aggs += [pl.col(S.steps_reward_column(r)).cast(pl.Float64).sum().alias(S.return_column(r)) for r in rewards]
     if success:
         first = pl.col(S.STEP).filter(pl.col(S.SUCCESS)).min().cast(pl.Int64) + 1
         aggs += [pl.col(S.SUCCESS).any().alias(S.SUCCESS), first.alias(SUCCESS_STEP)]

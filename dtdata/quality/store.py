@@ -40,7 +40,7 @@ def rewards_to_compute(store: Store, task: str, asked: tuple[str, ...]) -> list[
             )
         return relabelled
     for reward in asked:
-        if reward == Q.RECORDED:
+        if reward == S.RECORDED:
             if not store.meta(task).has_column(S.REWARD):
                 raise StoreError(f"task {task!r} has no recorded reward column", file=store.path, field=S.REWARD)
         elif reward not in relabelled:
@@ -59,7 +59,7 @@ def compute_returns(store: Store, task: str, rewards: list[str]) -> pl.DataFrame
     Reads only `episode`, `step`, the reward columns and `success`, one row group at a time.
     """
     success = bool(store.meta(task).rewards)  # relabelling writes the `success` column
-    cols = [S.EPISODE, S.STEP, *(Q.steps_reward_column(r) for r in rewards)] + ([S.SUCCESS] if success else [])
+    cols = [S.EPISODE, S.STEP, *(S.steps_reward_column(r) for r in rewards)] + ([S.SUCCESS] if success else [])
     parts: list[pl.DataFrame] = []
     for entry in store.meta(task).files():
         try:

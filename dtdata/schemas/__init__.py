@@ -41,6 +41,10 @@ def reward_column(name: str) -> str:
     return REWARD_PREFIX + name.replace("-", "_")
 
 
+def steps_reward_column(reward: str) -> str:
+    """The steps column a reward's return sums: `reward` as recorded, else `reward.<name>`."""
+    return REWARD if reward == RECORDED else reward_column(reward)
+
 def return_column(name: str) -> str:
     return RETURN_PREFIX + name.replace("-", "_")
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from dtdata import schemas as S
 from dtdata.viz import episodes as V
 
 GRID_COLUMNS = 4
@@ -26,7 +27,7 @@ LEGEND_EPISODES = 10  # the first time-series view shows a legend up to this man
 def signal_title(signal: str) -> str:
     head, _, tail = signal.partition("/")
     if head == "reward":
-        return f"reward.{tail}" if tail != V.RECORDED else "reward (recorded)"
+        return f"reward.{tail}" if tail != S.RECORDED else "reward (recorded)"
     if head == "rtg":
         return f"return-to-go ({tail})"
     if head == "action":

@@ -32,7 +32,6 @@ OBS = "/obs"  # camera observations as recorded in the store
 META = "/meta"
 TRAIN = "/train"
 
-RECORDED = S.RECORDED
 ACTION_NAMES = ("dx", "dy", "dz", "dax", "day", "daz", "gripper")
 EEF_COLUMN = "obs.robot0_eef_pos"
 OBJECT_COLUMN = "obs.object"  # its first three values are the object's position (Lift: the cube)
@@ -96,11 +95,7 @@ def meta_path(key: str) -> str:
 def reward_kinds(store: Store, task: str) -> list[str]:
     """`recorded` if the steps hold a recorded reward, then every relabelled reward, in manifest order."""
     meta = store.meta(task)
-    return ([RECORDED] if meta.has_column(S.REWARD) else []) + list(meta.rewards)
-
-
-def reward_column(kind: str) -> str:
-    return S.REWARD if kind == RECORDED else S.reward_column(kind)
+    return ([S.RECORDED] if meta.has_column(S.REWARD) else []) + list(meta.rewards)
 
 
 def signal_name(kind: str) -> str:
@@ -144,7 +139,7 @@ def split_by_episode(table: pa.Table, columns: Sequence[str]) -> dict[int, dict[
 def step_columns(store: Store, task: str, kinds: Sequence[str]) -> list[str]:
     """The steps columns the views read, those of them the task has."""
     have = set(store.steps_schema(task).names)
-    wanted = [reward_column(k) for k in kinds] + [S.SUCCESS, S.ACTION, EEF_COLUMN, OBJECT_COLUMN, GRIPPER_COLUMN,
+    wanted = [S.steps_reward_column(k) for k in kinds] + [S.SUCCESS, S.ACTION, EEF_COLUMN, OBJECT_COLUMN, GRIPPER_COLUMN,
                                                   RTG_COLUMN]
     return [c for c in dict.fromkeys(wanted) if c in have]
 
@@ -153,8 +148,8 @@ def episode_series(cols: dict[str, np.ndarray], kinds: Sequence[str], trained: s
     """Every signal of one episode; `trained` names the reward a rollout's target return-to-go counts down."""
     out: dict[str, np.ndarray] = {}
     for kind in kinds:
-        if reward_column(kind) in cols:
-            r = np.asarray(cols[reward_column(kind)], dtype=np.float64)
+        if S.steps_reward_column(kind) in cols:
+            r = np.asarray(cols[S.steps_reward_column(kind)], dtype=np.float64)
             out[f"reward/{signal_name(kind)}"] = r
             out[f"rtg/{signal_name(kind)}"] = return_to_go(r)
     if S.SUCCESS in cols:
@@ -167,8 +162,8 @@ def episode_series(cols: dict[str, np.ndarray], kinds: Sequence[str], trained: s
     if GRIPPER_COLUMN in cols:
         q = np.asarray(cols[GRIPPER_COLUMN], dtype=np.float64)
         out["gripper"] = q[:, 0] - q[:, 1] if q.shape[1] >= 2 else q[:, 0]  # Panda fingers move symmetrically
-    if RTG_COLUMN in cols and trained is not None and reward_column(trained) in cols:
-        achieved = return_to_go(cols[reward_column(trained)])
+    if RTG_COLUMN in cols and trained is not None and S.steps_reward_column(trained) in cols:
+        achieved = return_to_go(cols[S.steps_reward_column(trained)])
         out[RTG_TARGET] = np.stack([np.asarray(cols[RTG_COLUMN], np.float64), achieved], axis=1)
     return out
 
