@@ -16,6 +16,8 @@ from rich.table import Table
 
 from dtdata.errors import ConfigError, DtdataError
 from dtdata.io import digest
+from dtdata.learn.distributed import world_from_env  # no torch: reads torchrun's environment
+from dtdata.viz.sink import serve_until_interrupted
 
 app = typer.Typer(
     name="dtdata",
@@ -588,7 +590,6 @@ def train(
             return pipeline.run(config, progress)
 
     result = _call(go)
-    from dtdata.learn.distributed import world_from_env  # no torch: reads torchrun's environment
 
     if not world_from_env().is_main:  # under torchrun, rank 0 reports
         return
@@ -728,8 +729,6 @@ def inspect(
                      f"{result.log_seconds:.2f} s{rendered}", opened[result.sink]):
             out.print(line, soft_wrap=True, markup=False, highlight=False)  # paths and commands stay copyable
     if result.sink == "serve":
-        from dtdata.viz.sink import serve_until_interrupted
-
         serve_until_interrupted()
 
 

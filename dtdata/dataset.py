@@ -18,6 +18,7 @@ import pyarrow as pa
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
+from dtdata.learn.transitions import TransitionArrays
 from dtdata.quality import episodes as Q
 from dtdata.quality import scores as SC
 
@@ -213,7 +214,6 @@ def check_returns(store: Store, task: str, reward: str) -> dict[str, Any]:
 def load_transitions(store: Store, task: str, episode_ids: np.ndarray, lengths: np.ndarray, reward: str,
                      obs_keys: Sequence[str] = S.DEFAULT_OBS_KEYS) -> Any:
     """TransitionArrays of these episodes (ascending ids, with their lengths from the episodes table)."""
-    from dtdata.learn.transitions import TransitionArrays
 
     if len(episode_ids) == 0:
         raise ConfigError(f"no episodes of task {task!r} to make transitions of")

@@ -117,3 +117,93 @@ def test_the_import_graph_has_no_cycle():
         if m not in state:
             visit(m, [m])
     assert cycles == []
+
+
+#: third-party modules heavy enough to import only where used (each costs tens of milliseconds to seconds): the
+#: only ones a function may import; "rich.progress" because the CLI's own import must stay at typer and rich's core
+HEAVY = {"h5py", "matplotlib", "mujoco", "numpy", "PIL", "polars", "pyarrow", "ray", "rerun", "rich.progress",
+         "robosuite", "scipy", "torch"}
+
+
+def _heavy_name(name: str) -> str | None:
+    return next((h for h in HEAVY if name == h or name.startswith(h + ".")), None)
+
+
+def _split_imports(module: str) -> tuple[list[ast.stmt], list[ast.stmt]]:
+    """(module-level imports, imports inside functions) of `module`; `if TYPE_CHECKING:` imports are neither."""
+    path = MODULES[module]
+    tree = ast.parse(path.read_text(), str(path))
+    top: list[ast.stmt] = []
+    todo: list[ast.stmt] = list(tree.body)
+    while todo:  # module level, through top-level try / if blocks
+        node = todo.pop()
+        if isinstance(node, ast.Import | ast.ImportFrom):
+            top.append(node)
+        elif isinstance(node, ast.If) and "TYPE_CHECKING" not in ast.unparse(node.test):
+            todo += node.body + node.orelse
+        elif isinstance(node, ast.Try):
+            todo += node.body + node.orelse + node.finalbody + [s for h in node.handlers for s in h.body]
+    seen = {id(n) for n in top} | {id(n) for n in ast.walk(tree) if isinstance(n, ast.If)
+                                   and "TYPE_CHECKING" in ast.unparse(n.test) for n in ast.walk(n)}
+    inner = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom) and id(n) not in seen]
+    return top, inner
+
+
+def _targets(module: str, node: ast.stmt) -> list[str]:
+    """The modules an import statement loads: ours by module name, third-party by dotted name."""
+    if isinstance(node, ast.Import):
+        return [_owner(a.name) if a.name.split(".")[0] == "dtdata" else a.name for a in node.names]
+    assert isinstance(node, ast.ImportFrom)
+    base = node.module or ""
+    if node.level:
+        here = module.split(".") if MODULES[module].name == "__init__.py" else module.split(".")[:-1]
+        base = ".".join(here[: len(here) - node.level + 1] + ([node.module] if node.module else []))
+    if base.split(".")[0] != "dtdata":
+        return [base]
+    return [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else _owner(base) for a in node.names]
+
+
+SPLIT = {m: _split_imports(m) for m in MODULES}
+
+
+def _loads_at_import(module: str, memo: dict[str, frozenset[str]] = {}) -> frozenset[str]:  # noqa: B006
+    """The heavy third-party modules that importing `module` loads (through its own module-level imports)."""
+    if module not in memo:
+        memo[module] = frozenset()  # a cycle adds nothing
+        out: set[str] = set()
+        parts = module.split(".")
+        deps = {".".join(parts[:i]) for i in range(1, len(parts))} & set(MODULES)  # its parents run first
+        for node in SPLIT[module][0]:
+            for t in _targets(module, node):
+                if t in MODULES:
+                    deps.add(t)
+                elif (h := _heavy_name(t)) is not None:
+                    out.add(h)
+        for d in deps - {module}:
+            out |= _loads_at_import(d)
+        memo[module] = frozenset(out)
+    return memo[module]
+
+
+def test_the_heavy_scan_sees_the_heavy_modules():
+    assert "torch" in _loads_at_import("dtdata.learn.model")
+    assert "pyarrow" in _loads_at_import("dtdata.io.store")
+    assert _loads_at_import("dtdata.cli") == frozenset()  # `dtdata --help` starts without any of them
+    assert _loads_at_import("dtdata.engines") == frozenset()
+
+
+def test_imports_inside_functions_only_defer_heavy_modules():
+    """A function imports only a heavy third-party module, or one of ours that loads at import a heavy module
+    its importer does not: everything else, light or already loaded, is imported at the top."""
+    wrong = []
+    for m in MODULES:
+        for node in SPLIT[m][1]:
+            for t in _targets(m, node):
+                if t in MODULES:
+                    if not _loads_at_import(t) - _loads_at_import(m):
+                        wrong.append(f"{MODULES[m].relative_to(PACKAGE.parent)}:{node.lineno} imports {t} in a "
+                                     f"function, deferring nothing (it loads {sorted(_loads_at_import(t))})")
+                elif t.split(".")[0] != "dtdata" and _heavy_name(t) is None:
+                    wrong.append(f"{MODULES[m].relative_to(PACKAGE.parent)}:{node.lineno} imports {t} in a "
+                                 f"function: not a heavy module")
+    assert wrong == []

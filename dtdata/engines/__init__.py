@@ -5,7 +5,7 @@ must be a module-level function (it is pickled to the workers). Every engine giv
 same failures: an exception raised by `fn` arrives as itself (type, message, file, episode, field), and a
 worker process lost mid-run (killed, out of memory, its node gone) raises `dtdata.errors.EngineError`.
 
-Only the standard library is imported here: the local pool and ray are imported when an engine runs.
+Only the standard library is imported here (ray itself is imported when its engine runs).
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+from dtdata.engines import local as local_pool
+from dtdata.engines import ray as ray_pool
 from dtdata.errors import ConfigError
 
 ENGINES = ("local", "ray")
@@ -28,10 +30,8 @@ class LocalEngine:
     inherit: bool = False
 
     def map(self, fn: Callable[..., Any], items: Iterable[Any], args: tuple[Any, ...] = ()) -> Iterator[Any]:
-        from dtdata.engines.local import map_ordered
-
         start = "fork" if self.inherit else "spawn"
-        return map_ordered(fn, items, workers=self.workers, args=args, start_method=start)
+        return local_pool.map_ordered(fn, items, workers=self.workers, args=args, start_method=start)
 
 
 @dataclass(frozen=True)
@@ -42,9 +42,7 @@ class RayEngine:
     address: str | None = None
 
     def map(self, fn: Callable[..., Any], items: Iterable[Any], args: tuple[Any, ...] = ()) -> Iterator[Any]:
-        from dtdata.engines.ray import map_ordered
-
-        return map_ordered(fn, items, workers=self.workers, address=self.address, args=args)
+        return ray_pool.map_ordered(fn, items, workers=self.workers, address=self.address, args=args)
 
 
 Engine = LocalEngine | RayEngine
@@ -63,8 +61,6 @@ def get_engine(name: str, *, workers: int = 1, address: str | None = None, inher
             raise ConfigError("--address is for --engine ray")
         return LocalEngine(workers, inherit)
     if name == "ray":
-        from dtdata.engines.ray import require_ray
-
-        require_ray()
+        ray_pool.require_ray()
         return RayEngine(workers, address)
     raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {name!r}")

@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import dtdata
 from dtdata import schemas as S
 
 QUALITY_KEY = "quality"
@@ -33,8 +34,6 @@ SCORES_KEY = "quality_scores"
 
 
 def new_manifest() -> dict[str, Any]:
-    import dtdata
-
     return {
         "format": S.FORMAT_NAME,
         "format_version": S.FORMAT_VERSION,

@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io import commit as C
 from dtdata.io.atomic import link_or_copy, write_table_atomic
 
 if TYPE_CHECKING:  # polars is imported where a merge needs it: every writing command imports this module
@@ -61,8 +62,6 @@ class Reads:
 def rebase_transaction(txn: Any, theirs: dict[str, Any]) -> dict[str, Any]:
     """The manifest a transaction commits on top of `theirs`, its staged task folders re-based to match;
     raises StoreError naming what changed when they cannot be."""
-    from dtdata.io import commit as C
-
     try:
         final = merge_manifest(txn.base, txn.manifest, theirs)
     except Conflict as exc:
@@ -84,8 +83,6 @@ def rebase_transaction(txn: Any, theirs: dict[str, Any]) -> dict[str, Any]:
 
 
 def _conflict(txn: Any, theirs: dict[str, Any], what: str, task: str | None) -> StoreError:
-    from dtdata.io import commit as C
-
     since = txn.base.get("tasks", {}).get(task, {}).get("version", 0) if task else 0
     who = C.changed_by(theirs, task, since) if task else "another command"
     return StoreError(f"{what} was changed by {who} while this command ran; nothing was written "

@@ -9,6 +9,7 @@ state-dependent diagonal Gaussian; seeded, one CPU thread, so a store gives the 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -92,8 +93,6 @@ def _fit(x: np.ndarray, y: np.ndarray, config: LoglikConfig, seed: int):
 
 
 def _loglik(model, x, y):
-    import math
-
     out = model(x)
     mean, log_std = out.chunk(2, dim=-1)
     log_std = log_std.clamp(-5.0, 2.0)

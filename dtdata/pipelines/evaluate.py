@@ -32,9 +32,13 @@ import numpy as np
 
 from dtdata import rewards as R
 from dtdata import schemas as S
-from dtdata.errors import ConfigError, InputError
+from dtdata.engines import ENGINES, get_engine
+from dtdata.errors import ConfigError, DtdataError, InputError
 from dtdata.io.runs import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE, RunRecord, write_eval
+from dtdata.io.store import Store
 from dtdata.progress import Progress
+from dtdata.sim.env import check_obs_mode
+from dtdata.sim.rollout import RolloutSpec, rollout_seeds
 from dtdata.stats import summarise_rows, wilson_interval
 
 log = logging.getLogger(__name__)
@@ -62,9 +66,6 @@ class EvaluateConfig:
     prompt_from: str | None = None  # a prompted policy's prompt pool (pipelines/train/prompt_data); None: the run's own
 
     def __post_init__(self) -> None:
-        from dtdata.engines import ENGINES
-        from dtdata.sim.env import check_obs_mode
-
         if self.obs_mode is not None:
             check_obs_mode(self.obs_mode)
 
@@ -142,7 +143,6 @@ def resolve_target(spec: str | float, stats: dict[str, float]) -> float:
 
 def run(config: EvaluateConfig, progress: Progress | None = None) -> EvaluateResult:
     from dtdata.learn.trainer import load_policy
-    from dtdata.sim.rollout import RolloutSpec
 
     t0 = time.perf_counter()
     run_info = read_run(config.run_dir)
@@ -191,9 +191,6 @@ def training_obs_mode(run_info: RunRecord) -> tuple[str, str]:
     """The observation semantics of a run's training sources, as relabel's fidelity check recorded them
     (`fidelity.obs_mode` of their episodes), and where it came from: ("robomimic" | "fresh", "fidelity"), or
     ("robomimic", "default") when nothing was recorded (fidelity off, or the store is gone)."""
-    from dtdata.errors import DtdataError
-    from dtdata.io.store import Store
-
     resolved, column = run_info.resolved, "fidelity.obs_mode"
     try:
         eps = Store.open(Path(resolved["store"])).episodes(resolved["task"])
@@ -222,9 +219,6 @@ def reward_params(definition: dict[str, Any]) -> R.RewardParams:
 
 
 def _play(spec: Any, config: EvaluateConfig, progress: Progress | None) -> list[Any]:
-    from dtdata.engines import get_engine
-    from dtdata.sim.rollout import rollout_seeds
-
     seeds = [config.seed + i for i in range(config.episodes)]
     size = max(1, min(config.envs_per_worker, math.ceil(len(seeds) / config.workers)))
     chunks = [seeds[i : i + size] for i in range(0, len(seeds), size)]
@@ -335,7 +329,6 @@ def _convert_rollouts(h5: Path, store_path: Path, task: str, spec: Any, rollouts
 
     from dtdata.io import robomimic as rm
     from dtdata.io.ingest import add_robomimic_file
-    from dtdata.io.store import Store
 
     store = Store.open_or_create(store_path)
     with store.transaction("evaluate") as txn, rm.RobomimicReader(h5) as reader:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -35,7 +36,9 @@ import numpy as np
 
 from dtdata.errors import ConfigError
 from dtdata.progress import Progress
+from dtdata.sim import scripted
 from dtdata.sim.recorder import SOURCE_CODE, Episode, EpisodeSpec, Recorder, init_worker, record_in_worker
+from dtdata.sim.scripted import OPERATORS, TIERS
 
 log = logging.getLogger(__name__)
 
@@ -125,8 +128,6 @@ def run(config: GenerateConfig, progress: Progress | None = None) -> GenerateRes
 
 
 def _specs(config: GenerateConfig, source: str) -> list[EpisodeSpec]:
-    from dtdata.sim import scripted
-
     n = getattr(config, source)
     limit = MAX_STEPS[config.task][source]
     out = []
@@ -153,8 +154,6 @@ def _episode_runner(config: GenerateConfig) -> Iterator[Callable[[list[EpisodeSp
         recorder = Recorder(config.task)
         yield lambda specs: (recorder.record(spec) for spec in specs)
         return
-    import multiprocessing
-
     ctx = multiprocessing.get_context("spawn")  # MuJoCo state and forked parents do not mix well
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker,
                              initargs=(config.task,)) as pool:
@@ -210,8 +209,6 @@ def _masks(names: list[str], eps: list[Episode], source: str, seed: int) -> dict
             keys[f"{pct}_percent"] = subset
             keys[f"{pct}_percent_train"], keys[f"{pct}_percent_valid"] = _split(subset, rng)
     if source == "mh":
-        from dtdata.sim.scripted import OPERATORS, TIERS
-
         for op in OPERATORS:
             keys[op] = [n for n, e in zip(names, eps, strict=True) if e.spec.skill.name == op]
         for tier in TIERS:

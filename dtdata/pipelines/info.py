@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +13,7 @@ from dtdata.errors import InputError
 from dtdata.io import robomimic as rm
 from dtdata.io.manifest import selection_stale_reason
 from dtdata.io.store import Store
+from dtdata.pipelines.convert import detect_source
 
 
 @dataclass(frozen=True)
@@ -43,8 +44,6 @@ class InfoResult:
     env: dict[str, str] = field(default_factory=dict)  # task -> env_name
 
     def to_dict(self) -> dict[str, Any]:
-        from dataclasses import asdict
-
         d = asdict(self)
         d["path"] = str(self.path)
         return d
@@ -60,8 +59,6 @@ def run(config: InfoConfig) -> InfoResult:
 
 
 def _file_info(path: Path) -> InfoResult:
-    from dtdata.pipelines.convert import detect_source
-
     with rm.RobomimicReader(path) as reader:
         meta = reader.meta
         task = S.task_of(meta.env_args["env_name"])

@@ -27,8 +27,12 @@ from dtdata.io.runs import ROLLOUTS_DIR, RunRecord, is_run_dir, read_eval_json
 from dtdata.io.store import Store
 from dtdata.progress import Progress
 from dtdata.quality import episodes as Q
+from dtdata.viz import blueprint, sink
 from dtdata.viz import cameras as C
 from dtdata.viz import episodes as V
+from dtdata.viz import log as L
+from dtdata.viz.log import fmt
+from dtdata.viz.render import render_episodes
 
 log = logging.getLogger(__name__)
 
@@ -119,9 +123,6 @@ class InspectResult:
 
 
 def run(config: InspectConfig, progress: Progress | None = None) -> InspectResult:
-    from dtdata.viz import blueprint, sink
-    from dtdata.viz import log as L
-
     t0 = time.perf_counter()
     shown = _Shown.of_run(config) if is_run_dir(config.path) else _Shown.of_store(config, config.path)
     signals = V.signals_of(shown.views)
@@ -161,9 +162,6 @@ def run(config: InspectConfig, progress: Progress | None = None) -> InspectResul
 
 
 def _render(config: InspectConfig, shown: _Shown, stream: Any, progress: Progress | None) -> tuple[int, float]:
-    from dtdata.viz import log as L
-    from dtdata.viz.render import render_episodes
-
     t0 = time.perf_counter()
     frames = 0
     assert shown.store is not None and shown.task is not None
@@ -355,7 +353,6 @@ def training_columns(metrics: dict[str, np.ndarray]) -> list[str]:
 
 def run_markdown(run_dir: Path, run_info: RunRecord, evaluation: dict[str, Any] | None,
                  metrics: dict[str, np.ndarray]) -> str:
-    from dtdata.viz.log import fmt
 
     data = run_info.data
     lines = [f"## run {run_info.name or run_dir.name}", "", "| | |", "|---|---|",

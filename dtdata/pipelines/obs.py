@@ -22,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+import dtdata
 from dtdata import runner
 from dtdata import schemas as S
 from dtdata.engines import ENGINES
@@ -35,6 +36,7 @@ from dtdata.progress import Progress
 from dtdata.runner import Shard
 from dtdata.sim import observe as O
 from dtdata.sim.observe import ORIENTATION, EpisodeObs, EpisodeStates, ObsRequest
+from dtdata.sim.replay import FIDELITY_KEYS
 
 log = logging.getLogger(__name__)
 
@@ -243,7 +245,6 @@ def _record(txn: Transaction, task: str, request: ObsRequest, specs: dict[str, d
     import mujoco
     import robosuite
 
-    import dtdata
 
     for spec in specs.values():
         txn.set_column_spec(task, S.ColumnSpec.from_dict(spec))
@@ -259,7 +260,6 @@ def _record(txn: Transaction, task: str, request: ObsRequest, specs: dict[str, d
 def _update_fidelity(txn: Transaction, task: str, config: ObsRequest, keys: list[str]) -> None:
     """The episodes' recorded observation semantics (relabel's `fidelity.obs_mode`, which evaluation follows)
     now are the extracted ones; the replaced keys' recorded-vs-replay errors are zero by construction."""
-    from dtdata.sim.replay import FIDELITY_KEYS
 
     if not set(FIDELITY_KEYS) & set(keys):
         return

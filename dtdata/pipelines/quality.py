@@ -15,6 +15,7 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store
 from dtdata.quality import episodes as Q
+from dtdata.quality import scores as SC
 from dtdata.quality import store as quality_store
 
 log = logging.getLogger(__name__)
@@ -29,8 +30,6 @@ class QualityConfig:
     against: tuple[str, ...] | None = None  # judge the scores against these ordered masks (best first) or a column
 
     def __post_init__(self) -> None:
-        from dtdata.quality import scores as SC
-
         for name in self.scores:
             if name not in ("all", "auto"):
                 SC.get(name)

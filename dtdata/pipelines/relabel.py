@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pyarrow as pa
 
+import dtdata
 from dtdata import rewards as R
 from dtdata import runner
 from dtdata import schemas as S
@@ -27,6 +28,8 @@ from dtdata.io.shards import ShardSet
 from dtdata.io.store import Store, Transaction
 from dtdata.progress import Progress
 from dtdata.sim import replay as RP
+from dtdata.sim import workers
+from dtdata.sim.env import versions
 from dtdata.sim.replay import EpisodeSignals
 
 log = logging.getLogger(__name__)
@@ -140,8 +143,6 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
                 raise SimulationError(exc.message, file=entry.name, field=exc.field) from exc
 
     def finish() -> None:
-        from dtdata.sim import workers
-
         if local:
             workers.release()  # the envs this process built: the merge and the writes need none of them
 
@@ -215,8 +216,5 @@ def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, s
 
 
 def _provenance(signals: frozenset[str]) -> dict[str, Any]:
-    import dtdata
-    from dtdata.sim.env import versions
-
     return {"dtdata": dtdata.__version__, **versions(),
             "signals": sorted(signals), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -20,6 +20,7 @@ from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.manifest import TaskMeta
 from dtdata.io.store import Store, Transaction, column_to_numpy
+from dtdata.learn.loglik import LoglikConfig, bc_loglik, groups_of
 from dtdata.quality import episodes as Q
 from dtdata.quality import scores as SC
 
@@ -227,8 +228,6 @@ def _episodes_of(group: pa.Table, state_cols: Sequence[str],
 
 
 def _learned(store: Store, task: str, episodes: pl.DataFrame, arrays: dict) -> list[float | None]:
-    from dtdata.learn.loglik import bc_loglik, groups_of
-
     ids = episodes[S.EPISODE].to_list()
     operators = [SC.operator_of(k) for k in episodes[Q.FILTER_KEYS].to_list()]
     groups = groups_of(ids, operators)
@@ -249,8 +248,6 @@ def definition(name: str) -> dict[str, Any]:
     elif name == "gripper-chatter":
         record |= {"grip_eps": SC.GRIP_EPS}
     elif d.learned:
-        from dtdata.learn.loglik import LoglikConfig
-
         c = LoglikConfig()
         record |= {"hidden": c.hidden, "steps": c.steps, "folds": c.folds, "seed": c.seed}
     return record

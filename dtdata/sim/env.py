@@ -24,6 +24,7 @@ import numpy as np
 
 from dtdata.errors import ConfigError, SimulationError
 from dtdata.schemas import TASKS, task_of  # noqa: F401  (the task table is the store's; re-exported here)
+from dtdata.sim.models import ModelPatcher
 
 log = logging.getLogger(__name__)
 
@@ -589,7 +590,6 @@ def load_recorded_model(env: Any, xml: str, patcher: Any) -> tuple[Any, bool]:
     patcher for the next call and whether the model was loaded in full."""
     import mujoco
 
-    from dtdata.sim.models import ModelPatcher
 
     if patcher is not None and patcher.patch(xml):
         mujoco.mj_resetData(patcher.model, env.sim.data._data)

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from dtdata.sim import scripted
+
 SOURCE_CODE = {"ph": 0, "mh": 1, "mg": 2}  # folded into every episode's seed
 
 
@@ -119,7 +121,6 @@ class Recorder:
 def rollout(env: Any, spec: EpisodeSpec, model_file: str) -> Episode:
     """Run `spec`'s policy from the env's current state until it stops; what is read from states is extract's."""
     from dtdata.sim import env as sim
-    from dtdata.sim import scripted
 
     code = SOURCE_CODE[spec.source]
     policy = scripted.PickPolicy(spec.skill, np.random.default_rng([spec.seed, code, spec.index, 1]),

@@ -27,7 +27,9 @@ from typing import Any
 import numpy as np
 
 from dtdata import rewards as R
-from dtdata.sim import workers
+from dtdata.learn.prompts import PromptWindows, attach
+from dtdata.learn.windows import RolloutContext
+from dtdata.sim import memory, workers
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +97,6 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> 
     `actor`, if given, chooses the actions in place of the checkpoint's policy (same `act(**window)` call,
     same windows); the checkpoint still gives the context, normalisation and return-to-go scale.
     """
-    from dtdata.learn.windows import RolloutContext
 
     policy, meta = _policy(spec.checkpoint, spec.device)
     policy = policy if actor is None else actor
@@ -113,8 +114,6 @@ def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> 
         states = np.stack([_state_vector(o, spec.obs_keys) if o is not None else np.zeros(width) for o in obs])
         window = ctx.observe(states)  # [n, K, ...]: the windows of every env, built as in training
         if spec.prompts is not None:
-            from dtdata.learn.prompts import attach
-
             window = attach(window, {k: np.concatenate([spec.prompts[int(s)][k] for s in seeds])
                                      for k in spec.prompts[int(seeds[0])]})
         idx = np.flatnonzero(live)
@@ -145,7 +144,6 @@ def act_each(policy: Any, window: Any, idx: np.ndarray, device: str = "cpu") -> 
     import torch
 
     from dtdata.learn.model import INPUT_KEYS, PROMPT_KEYS
-    from dtdata.learn.prompts import PromptWindows
 
     keys = INPUT_KEYS + (PROMPT_KEYS if isinstance(window, PromptWindows) else ())
     threads = torch.get_num_threads()
@@ -241,8 +239,6 @@ def _envs(env_args: dict[str, Any], n: int) -> list[Any]:
     envs: list[Any] = workers.get("rollout-envs", env_args, list, close=lambda es: [e.close() for e in es],
                                   only=True)
     if len(envs) < n:
-        from dtdata.sim import memory
-
         while len(envs) < n:
             envs.append(E.make_env(env_args, reward_shaping=True, seed=len(envs)))
         memory.release()  # what the model compiles left free, before the resets compile again

@@ -16,6 +16,8 @@ import json
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+from dtdata.sim import memory
+
 T = TypeVar("T")
 
 _CACHE: dict[tuple[str, str], tuple[Any, Callable[[Any], None] | None]] = {}
@@ -44,7 +46,6 @@ def release(kind: str | None = None) -> None:
     _drop(kind)
     if kind is None:
         from dtdata.sim import env as E
-        from dtdata.sim import memory
 
         E.clear_model_cache()
         memory.clear_mesh_cache()

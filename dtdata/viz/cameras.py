@@ -31,6 +31,7 @@ from dtdata.errors import StoreError
 from dtdata.io.store import Store
 from dtdata.progress import Progress
 from dtdata.viz import episodes as V
+from dtdata.viz import log as L
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +147,6 @@ def log_recorded(rec: Any, store: Store, task: str, views: Sequence[V.EpisodeVie
                  quality: int = JPEG_QUALITY, budget: int = BATCH_BYTES,
                  progress: Progress | None = None) -> Logged:
     """Every frame of `cameras` for the episodes of `views`, each episode a tile of its camera's view."""
-    from dtdata.viz import log as L
 
     t0 = time.perf_counter()
     for camera in cameras:

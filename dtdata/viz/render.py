@@ -18,6 +18,7 @@ from dtdata import schemas as S
 from dtdata.errors import SimulationError, StoreError
 from dtdata.io.store import Store
 from dtdata.progress import Progress
+from dtdata.sim import env as E
 from dtdata.viz import episodes as V
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,6 @@ def render_steps(length: int, every: int) -> np.ndarray:
 def render_episodes(store: Store, task: str, rows: Sequence[dict[str, Any]], *, every: int, size: int,
                     camera: str, progress: Progress | None = None) -> Iterator[Frames]:
     """Frames of each episode (rows of the episodes table), one episode at a time."""
-    from dtdata.sim import env as E
 
     ids = [int(r[S.EPISODE]) for r in rows]
     states = V.split_by_episode(store.read_steps(task, [S.STATE], episodes=ids), [S.STATE])
@@ -67,8 +67,6 @@ def render_episodes(store: Store, task: str, rows: Sequence[dict[str, Any]], *, 
 
 
 def _make_env(store: Store, task: str, source: str, size: int, camera: str) -> Any:
-    from dtdata.sim import env as E
-
     try:
         env_args = store.meta(task).env_args(source)
     except KeyError:

@@ -24,6 +24,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
+
+import dtdata
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, TrainingError
 from dtdata.io.atomic import atomic_path, write_table_atomic
@@ -38,12 +41,20 @@ from dtdata.io.runs import (
     RunRecord,
 )
 from dtdata.io.store import Store
+from dtdata.learn import distributed
+from dtdata.learn.prompts import PromptSource
+from dtdata.learn.windows import episode_returns
+from dtdata.pipelines import evaluate
 from dtdata.pipelines.evaluate import EvaluateResult
 from dtdata.pipelines.train import stages as ST
+from dtdata.pipelines.train import training_data
 from dtdata.pipelines.train.config import TrainPipelineConfig, usage_error
+from dtdata.pipelines.train.mixing_data import window_mix
+from dtdata.pipelines.train.prompt_data import training_pool
 from dtdata.pipelines.train.stages import StageLog, StageSummary, require_inputs
 from dtdata.pipelines.train.training_data import DataSpec, TrainingData
 from dtdata.progress import Progress
+from dtdata.sim import memory
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -71,9 +82,7 @@ class TrainPipelineResult:
 
 
 def run(config: TrainPipelineConfig, progress: Progress | None = None) -> TrainPipelineResult:
-    from dtdata.learn import distributed
     from dtdata.learn.trainer import resolve_device
-    from dtdata.sim import memory
 
     memory.cap_arenas()  # before the stages start their thread pools
     world = distributed.world_from_env()
@@ -158,7 +167,6 @@ def _check_run_dir(out: Path) -> Path:
 
 def _load(config: TrainPipelineConfig, store: Store, task: str, select: str | None,
           files: tuple[str, ...] | None) -> TrainingData:
-    from dtdata.pipelines.train import training_data
 
     return training_data.load(store, _spec(config, task, select, files))
 
@@ -173,7 +181,6 @@ def _mix(config: TrainPipelineConfig, store: Store, task: str, select: str | Non
     """With --mix or --priority: the WindowMix to train on and what run.json records of its sources."""
     if config.mix is None and config.priority is None:
         return None
-    from dtdata.pipelines.train.mixing_data import window_mix
 
     return window_mix(store, task, _spec(config, task, select, files), config.mix, config.priority, config.alpha)
 
@@ -183,7 +190,6 @@ def _prompts(config: TrainPipelineConfig, store: Store, task: str, select: str |
     """With --prompt K: the prompt pool (pipelines/train/prompt_data.PromptData)."""
     if not config.prompt:
         return None
-    from dtdata.pipelines.train.prompt_data import training_pool
 
     return training_pool(store, task, _spec(config, task, select, files), config.prompt_from, config.prompt,
                          int(data.arrays.states.shape[1]))
@@ -205,10 +211,7 @@ def _learn_errors(fn: Callable[[], T]) -> T:
 
 def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path, progress: Progress | None,
            mix: tuple[Any, list[dict[str, Any]]] | None = None, prompts: Any = None) -> tuple[Any, dict[str, Any]]:
-    import numpy as np
-
     from dtdata.learn.trainer import train
-    from dtdata.learn.windows import episode_returns
 
     run_dir.mkdir(parents=True, exist_ok=True)
     # a previous run's evaluation would describe the old checkpoint
@@ -231,12 +234,9 @@ def _train(config: TrainPipelineConfig, data: TrainingData, run_dir: Path, progr
         progress("train", 0, steps, "")
     source = None
     if prompts is not None:
-        from dtdata.learn.prompts import PromptSource
-
         source = PromptSource(prompts.arrays, prompts.ids, data.episode_ids)
     result = train(model_config, train_config, arrays, scale, run_dir, progress=report,
                    mix=None if mix is None else mix[0], prompts=source)
-    from dtdata.learn import distributed
 
     if distributed.is_main():  # the checkpoint is rank 0's
         _annotate_checkpoint(result.checkpoint_path, data)
@@ -262,7 +262,6 @@ def _annotate_checkpoint(path: Path, data: TrainingData) -> None:
 
 def _write_run(run_dir: Path, config: TrainPipelineConfig, resolved: dict[str, Any],
                data: TrainingData | _RunRecord, train_info: dict[str, Any], stages: StageLog) -> None:
-    import dtdata
 
     RunRecord(name=run_dir.name, model=config.model, config=config.to_dict(), resolved=resolved,
               data=data.summary(), env_args=data.env_args, train=train_info,
@@ -271,8 +270,6 @@ def _write_run(run_dir: Path, config: TrainPipelineConfig, resolved: dict[str, A
 
 
 def _evaluate(config: TrainPipelineConfig, run_dir: Path, progress: Progress | None) -> EvaluateResult:
-    from dtdata.pipelines import evaluate
-
     result = evaluate.run(evaluate.EvaluateConfig(run_dir, episodes=config.eval_episodes, workers=config.workers,
                                                   horizon=config.eval_horizon, seed=config.eval_seed), progress)
     _add_eval_metrics(run_dir / METRICS, result)

@@ -16,6 +16,7 @@ from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.errors import ConfigError
 from dtdata.quality import episodes as Q
+from dtdata.quality.store import check_rank_by
 
 DEFAULT_STEPS = 3000  # gradient steps when neither --steps nor --epochs is given
 
@@ -75,8 +76,6 @@ class TrainPipelineConfig:
         if self.top is not None and not 0 < self.top <= 1:
             raise ConfigError(f"--top must be in (0, 100%], got {self.top!r}")
         if self.score is not None:
-            from dtdata.quality.store import check_rank_by
-
             check_rank_by(self.score, self.top, "--score")
         if self.top_by not in Q.TOP_BY:
             raise ConfigError(f"--by must be one of {', '.join(Q.TOP_BY)}, got {self.top_by!r}")

@@ -18,8 +18,13 @@ from typing import Any
 import numpy as np
 
 from dtdata import schemas as S
+from dtdata.dataset import Selection, open_store
 from dtdata.errors import ConfigError, StoreError
+from dtdata.io.runs import ROLLOUTS_DIR
 from dtdata.learn import mixing as M
+from dtdata.learn.transitions import TransitionSampler
+from dtdata.learn.windows import EpisodeArrays, Normalizer, WindowSampler, episode_returns
+from dtdata.pipelines.train.training_data import choose_episodes
 
 #: a --mix source naming the training data itself (the store, --sources and --select of the command)
 DEMOS = "demos"
@@ -60,8 +65,6 @@ def parse_mix(text: str) -> list[tuple[str, float]]:
 def resolve(name: str, demos: Any) -> Any:
     """A --mix source name as a selection: `demos` (the training data), a store folder or a run folder (its
     rollouts store), optionally `#MASK`, or a source or filter key of the training data's store."""
-    from dtdata.dataset import open_store
-    from dtdata.io.runs import ROLLOUTS_DIR
 
     if name == DEMOS:
         return demos
@@ -88,7 +91,6 @@ def resolve(name: str, demos: Any) -> Any:
 
 def episode_arrays(selection: Any, reward: str, obs_keys: Sequence[str]) -> Any:
     """A selection's steps as EpisodeArrays (the chosen obs keys side by side, the action, the reward)."""
-    from dtdata.learn.windows import EpisodeArrays
 
     _check_columns(selection, [S.reward_column(reward)], obs_keys)
     cols = [*(f"obs.{k}" for k in obs_keys), S.ACTION, S.reward_column(reward)]
@@ -136,7 +138,6 @@ def mix_windows(parts: Sequence[MixPart], *, context: int, reward: str = S.DEFAU
                 beta: float = 0.4, seed: int = 0, rtg_scale: float | None = None) -> tuple[M.MixedSampler, Any, float]:
     """A MixedSampler of DT windows over the parts, with the normaliser and RTG scale it shares:
     (sampler, Normalizer, rtg_scale); rtg_scale defaults to 1 / the largest absolute return in the mix."""
-    from dtdata.learn.windows import Normalizer, WindowSampler, episode_returns
 
     arrays = [episode_arrays(p.selection, reward, obs_keys) for p in parts]
     normalizer = Normalizer.from_data(np.concatenate([a.states for a in arrays]))
@@ -152,8 +153,6 @@ def mix_transitions(parts: Sequence[MixPart], *, reward: str = S.DEFAULT_REWARD,
                     beta: float = 0.4, seed: int = 0, normalize: bool = False) -> M.MixedSampler:
     """A MixedSampler of n-step transitions (`dtdata returns` first) over the parts; obs normalised with the
     mix's mean and std if `normalize`."""
-    from dtdata.learn.transitions import TransitionSampler
-    from dtdata.learn.windows import Normalizer
 
     arrays = [p.selection.transitions(reward, obs_keys) for p in parts]
     normalizer = Normalizer.from_data(np.concatenate([a.obs for a in arrays])) if normalize else None
@@ -186,8 +185,6 @@ def window_mix(store: Any, task: str, spec: Any, mix: Sequence[tuple[str, float]
                alpha: float) -> tuple[M.WindowMix, list[dict[str, Any]]]:
     """`dtdata train --mix`: the WindowMix of the named sources (`demos` = the episodes `spec` chooses) and
     what run.json records of each (name, store, task, episodes, steps, ratio)."""
-    from dtdata.dataset import Selection
-    from dtdata.pipelines.train.training_data import choose_episodes
 
     demos = Selection(store, task, choose_episodes(store, task, spec))
     parts = [MixPart(name, resolve(name, demos), ratio) for name, ratio in (mix or ((DEMOS, 1.0),))]

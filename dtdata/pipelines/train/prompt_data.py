@@ -17,8 +17,13 @@ from typing import Any
 import numpy as np
 
 from dtdata import schemas as S
+from dtdata.dataset import Selection
 from dtdata.errors import ConfigError, StoreError
-from dtdata.pipelines.train.mixing_data import DEMOS, check_same_reward, episode_arrays, resolve
+from dtdata.io.runs import RUN_FILE
+from dtdata.io.store import Store
+from dtdata.learn.prompts import PromptPool, prompt_for_seed
+from dtdata.pipelines.train.mixing_data import DEMOS, MixPart, check_same_reward, episode_arrays, resolve
+from dtdata.pipelines.train.training_data import choose_episodes
 
 
 @dataclass(frozen=True)
@@ -32,7 +37,6 @@ class PromptData:
 
 def pool(demos: Any, name: str, k: int, reward: str, obs_keys: Sequence[str]) -> PromptData:
     """The pool `name` names, `demos` being the selection `demos` stands for."""
-    from dtdata.pipelines.train.mixing_data import MixPart
 
     chosen = resolve(name, demos)
     where = chosen.store.path / chosen.task
@@ -49,8 +53,6 @@ def pool(demos: Any, name: str, k: int, reward: str, obs_keys: Sequence[str]) ->
 
 def training_pool(store: Any, task: str, spec: Any, name: str | None, k: int, state_dim: int) -> PromptData:
     """`dtdata train --prompt K [--prompt-from SRC]`: the pool, SRC defaulting to the training data."""
-    from dtdata.dataset import Selection
-    from dtdata.pipelines.train.training_data import choose_episodes
 
     demos = Selection(store, task, choose_episodes(store, task, spec))
     data = pool(demos, name or DEMOS, k, spec.reward, spec.obs_keys)
@@ -64,8 +66,6 @@ def recorded_pool(record: dict[str, Any]) -> Any:
     """The selection a run's prompt record names (its store's episodes with those ids)."""
     import polars as pl
 
-    from dtdata.dataset import Selection
-    from dtdata.io.store import Store
 
     store = Store.open(record["store"])
     episodes = store.episodes(record["task"]).filter(pl.col(S.EPISODE).is_in(record["episodes"])).sort(S.EPISODE)
@@ -79,8 +79,6 @@ def evaluation_prompts(run_dir: Path, run_info: Any, name: str | None, normalize
                        seeds: Sequence[int]) -> tuple[dict[int, dict[str, np.ndarray]], dict[str, Any]]:
     """The prompt of every evaluation seed, from the run's recorded pool or the one `name` names, and the
     pool's record (for eval.json)."""
-    from dtdata.io.runs import RUN_FILE
-    from dtdata.learn.prompts import PromptPool, prompt_for_seed
 
     record = run_info.resolved.get("prompt")
     if record is None:

@@ -14,13 +14,16 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, DtdataError, InputError, StoreError
 from dtdata.io.runs import STORE_DIR
 from dtdata.io.store import Store
+from dtdata.pipelines import quality, relabel, select
 from dtdata.pipelines.train.config import TrainPipelineConfig
 from dtdata.progress import Progress
 from dtdata.quality import episodes as Q
+from dtdata.quality import store as quality_store
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +87,6 @@ def store_stage(config: TrainPipelineConfig, stages: StageLog,
 def relabel_stage(config: TrainPipelineConfig, store: Store, task: str, stages: StageLog,
                   progress: Progress | None) -> Store:
     """Relabel when the training reward is missing: every reward if none is there yet, else only this one."""
-    from dtdata import rewards as R
-    from dtdata.pipelines import relabel
 
     have = store.meta(task).rewards
     with stages.stage("relabel") as note:
@@ -103,8 +104,6 @@ def relabel_stage(config: TrainPipelineConfig, store: Store, task: str, stages: 
 
 def quality_stage(config: TrainPipelineConfig, store: Store, task: str, stages: StageLog) -> Store:
     """Returns, success and percentiles of every relabelled reward whose columns are missing or stale."""
-    from dtdata.pipelines import quality
-    from dtdata.quality import store as quality_store
 
     meta = store.meta(task)
     columns = store.episodes(task).columns
@@ -131,7 +130,6 @@ def selection_name(config: TrainPipelineConfig) -> str:
 
 def select_stage(config: TrainPipelineConfig, store: Store, task: str, stages: StageLog) -> tuple[str | None, Store]:
     """With --top, the top-X selection (made unless one with the same definition exists); else --select."""
-    from dtdata.pipelines import select
 
     if config.top is None:
         return (config.select, store) if config.select is None else _fresh_selection(config.select, store, task, stages)
@@ -155,7 +153,6 @@ def select_stage(config: TrainPipelineConfig, store: Store, task: str, stages: S
 
 def _fresh_selection(name: str, store: Store, task: str, stages: StageLog) -> tuple[str, Store]:
     """`--select NAME`: made again first when what it was made from has changed since."""
-    from dtdata.pipelines import select
 
     meta = store.meta(task)
     reason = select.stale_reason(meta, name)

@@ -18,6 +18,7 @@ import pyarrow as pa
 from dtdata import schemas as S
 from dtdata.errors import ConfigError, StoreError
 from dtdata.io.store import Store, column_to_numpy
+from dtdata.learn.windows import EpisodeArrays
 from dtdata.quality import episodes as Q
 from dtdata.quality import store as quality_store
 
@@ -92,7 +93,6 @@ def choose_episodes(store: Store, task: str, spec: DataSpec) -> Any:
 
 def load(store: Store, spec: DataSpec) -> TrainingData:
     """The chosen episodes' steps as EpisodeArrays, with what a run records about its data."""
-    from dtdata.learn.windows import EpisodeArrays
 
     task = spec.task or store.only_task()
     meta = store.meta(task)
