@@ -46,10 +46,10 @@ def build_store(workdir: Path, episodes: int = 100, length: int = 200, seed: int
     rng = np.random.default_rng(seed)
     with store.transaction() as txn:
         for entry in store.files(task):
-            n = entry["steps"]
+            n = entry.steps
             success = rng.random(n) < 0.01
             dense = rng.random(n)
-            txn.set_step_columns(entry["part"], {
+            txn.set_step_columns(entry.part, {
                 S.reward_column("dense"): pa.array(dense), S.reward_column("sparse"): pa.array(success * 1.0),
                 S.reward_column("semi-sparse"): pa.array(dense + 300.0 * success), S.SUCCESS: pa.array(success),
             })

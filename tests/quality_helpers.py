@@ -50,8 +50,8 @@ def add_rewards(store_path: Path, dense: Mapping[int, Sequence[float] | float] |
     dense, success_step = dense or {}, success_step or {}
     with store.transaction() as txn:
         for entry in store.files(task):
-            ids = _part_episodes(store, entry["part"])
-            txn.set_step_columns(entry["part"], _columns_for(ids, dense, success_step, horizon))
+            ids = _part_episodes(store, entry.part)
+            txn.set_step_columns(entry.part, _columns_for(ids, dense, success_step, horizon))
         txn.manifest["tasks"][task]["rewards"] = rewards_manifest(horizon)
         txn.commit()
     return store

@@ -119,7 +119,7 @@ def _contents(path: Path) -> dict:
         tm.get("replay", {}).pop("at", None)
         tm.pop("dir", None)
         tm.pop("history", None)
-    steps = {e["part"]: pq.read_table(path / e["part"]) for e in store.files("lift")}
+    steps = {e.part: pq.read_table(path / e.part) for e in store.files("lift")}
     return {"manifest": manifest, "episodes": store.episodes("lift").to_dicts(), "steps": steps}
 
 

@@ -304,7 +304,7 @@ def test_a_failure_while_writing_leaves_no_output_and_keeps_the_old_one(image_st
     broken = tmp_path / "store"
     shutil.copytree(image_store, broken, symlinks=True)
     entry = Store.open(broken).files("lift")[0]
-    frames = Store.open(broken).resolve(entry["frames"]["part"])
+    frames = Store.open(broken).resolve(entry.frames_part)
     table = pq.read_table(frames)
     pq.write_table(table.slice(0, table.num_rows - 3), frames)
     out = tmp_path / "out" / "ds"

@@ -245,7 +245,7 @@ def test_a_failure_while_writing_leaves_no_output_and_keeps_the_old_one(store, t
     broken = tmp_path / "store"
     shutil.copytree(store, broken, symlinks=True)
     entry = Store.open(broken).files("lift")[-1]
-    part = Store.open(broken).resolve(entry["part"])
+    part = Store.open(broken).resolve(entry.part)
     table = pq.read_table(part)
     pq.write_table(table.filter(table["episode"].to_numpy() != 6), part)
     root = tmp_path / "root"

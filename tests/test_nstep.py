@@ -224,7 +224,7 @@ def test_non_finite_reward_names_episode_and_field_and_writes_nothing(store):
     before = Store.open(store).manifest
     res = runner.invoke(app, ["returns", str(store), "--reward", "dense"])
     assert res.exit_code == 1
-    part = Store.open(store).files("lift", ["mg"])[0]["part"]
+    part = Store.open(store).files("lift", ["mg"])[0].part
     assert res.stderr.strip() == (f"error: {store / part}: 2: reward.dense: reward is nan at step 2; "
                                   "returns need finite rewards")
     assert Store.open(store).manifest == before

@@ -112,7 +112,7 @@ def test_images_equal_robomimic(generated, tmp_path):
     assert pixels == {f"{c}_image": 0 for c in CAMERAS}
     s = Store.open(store)
     entry = s.files("lift")[0]
-    assert set(entry["frames"]["columns"]) == {f"{g}.{c}_image" for g in ("obs", "next_obs") for c in CAMERAS}
+    assert set(entry.frames_columns) == {f"{g}.{c}_image" for g in ("obs", "next_obs") for c in CAMERAS}
     assert s.task("lift")["obs"]["image_orientation"] == "top-down"
     assert s.task("lift")["obs"]["columns"]["obs.agentview_image"]["renderer"] in ("egl", "osmesa")
 

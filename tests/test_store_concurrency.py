@@ -57,9 +57,9 @@ def _consistent(store: Path) -> Store:
     s = Store.open(store)
     eps = s.episodes("lift")
     assert eps["episode"].n_unique() == eps.height
-    assert eps.height == sum(f["episodes"] for f in s.files("lift"))
+    assert eps.height == sum(f.episodes for f in s.files("lift"))
     steps = s.read_steps("lift", [S.ACTION])
-    assert steps.num_rows == eps["length"].sum() == sum(f["steps"] for f in s.files("lift"))
+    assert steps.num_rows == eps["length"].sum() == sum(f.steps for f in s.files("lift"))
     return s
 
 
@@ -71,8 +71,8 @@ def test_two_converts_of_different_files_both_land(tmp_path, files):
                                      ["convert", str(files["more_mg"]), "--out", str(store), "--source", "mg"])
         assert rc1 == 0 and rc2 == 0, (e1, e2)  # disjoint changes: both re-base
         s = _consistent(store)
-        assert sorted(f["name"] for f in s.files("lift")) == ["lift_mg.hdf5", "more_mg.hdf5"]
-        assert len({f["part"] for f in s.files("lift")}) == 2
+        assert sorted(f.name for f in s.files("lift")) == ["lift_mg.hdf5", "more_mg.hdf5"]
+        assert len({f.part for f in s.files("lift")}) == 2
         table.append((rc1, rc2))
     assert len(table) == ROUNDS
 
@@ -116,7 +116,7 @@ def test_select_beside_another_writer(tmp_path, files, other):
             assert "return.recorded" in s.episodes("lift").columns
         if other == "convert":
             assert ok2, e2  # convert reads nothing select wrote
-            assert "more_mg.hdf5" in [f["name"] for f in s.files("lift")]
+            assert "more_mg.hdf5" in [f.name for f in s.files("lift")]
             if ok1:
                 from dtdata.pipelines import select
 
@@ -174,7 +174,7 @@ def test_relabel_beside_another_writer(tmp_path, generated, other):
         if ok1 and (other != "convert" or not ok2):
             assert "reward.dense" in schema and "dense" in s.task("lift")["rewards"]
         if other == "convert" and ok2:
-            assert "mh" in {f["source"] for f in s.files("lift")}
+            assert "mh" in {f.source for f in s.files("lift")}
             assert not s.task("lift")["rewards"] or ok1 and "dense" in s.task("lift")["rewards"]
             if s.task("lift")["rewards"]:  # relabel came last: every part has its rewards
                 assert s.read_steps("lift", ["reward.dense"])["reward.dense"].null_count == 0

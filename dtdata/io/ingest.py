@@ -103,14 +103,13 @@ def add_robomimic_file(txn: Transaction, reader: rm.RobomimicReader, source: str
             writers.discard()
         raise
     txn.set_next_episode(next_id)
-    entry = _file_entry(meta, path, source, part, len(ep_rows), steps)
-    if writers is not None and writers.heavy:
-        entry["frames"] = {"part": S.frames_part_path(part), "columns": writers.heavy}
+    heavy = tuple(writers.heavy) if writers is not None else ()
+    entry = _file_entry(meta, path, source, part, len(ep_rows), steps, heavy)
     txn.add_file(task, entry)
     _write_episodes(txn, task, path.name, ep_rows)
     _write_models(txn, task, models)
     return AddedFile(path.name, task, source, len(ep_rows), steps, path.stat().st_size, old is not None,
-                     FileEntry.of(entry))
+                     entry)
 
 
 def _specs_of(demo: rm.Demo) -> dict[str, S.ColumnSpec]:
@@ -258,20 +257,20 @@ def _episode_row(
     }
 
 
-def _file_entry(meta: rm.FileMeta, path: Path, source: str, part: str, episodes: int, steps: int) -> dict[str, Any]:
-    return {
-        "name": path.name,
-        "source": source,
-        "part": part,
-        "episodes": episodes,
-        "steps": steps,
-        "bytes": path.stat().st_size,
-        "root_attrs": rm.encode_attrs(meta.root_attrs),
-        "data_attrs": rm.encode_attrs(meta.data_attrs),
-        "masks": {k: rm.encode_attr(v) for k, v in meta.masks.items()},
-        "extra": {k: rm.encode_attr(v) for k, v in meta.extra.items()},
-        "extra_attrs": {k: rm.encode_attrs(v) for k, v in meta.extra_attrs.items()},
-    }
+def _file_entry(meta: rm.FileMeta, path: Path, source: str, part: str, episodes: int, steps: int,
+                heavy: tuple[str, ...]) -> FileEntry:
+    """The manifest's entry for a converted file; `heavy`: the columns written to its frames part."""
+    return FileEntry(
+        path.name, source, part, episodes, steps, bytes=path.stat().st_size,
+        frames_part=S.frames_part_path(part) if heavy else None, frames_columns=heavy,
+        raw={
+            "root_attrs": rm.encode_attrs(meta.root_attrs),
+            "data_attrs": rm.encode_attrs(meta.data_attrs),
+            "masks": {k: rm.encode_attr(v) for k, v in meta.masks.items()},
+            "extra": {k: rm.encode_attr(v) for k, v in meta.extra.items()},
+            "extra_attrs": {k: rm.encode_attrs(v) for k, v in meta.extra_attrs.items()},
+        },
+    )
 
 
 def _write_episodes(txn: Transaction, task: str, file_name: str, rows: list[dict[str, Any]]) -> None:

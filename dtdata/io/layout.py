@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io.manifest import FileEntry
 
 #: codec of the frames part's heavy columns: none (their `episode` and `step` are zstd, as in the steps part).
 #: On noisy 84x84 renders zstd level 1 saved half the bytes and made `convert` about three times slower;
@@ -29,12 +30,6 @@ FRAMES_CODEC = "none"
 #: columns never repeat enough: their dictionaries were given up after a page, which made writes 2x slower and
 #: files 25% larger)
 STEPS_WRITE_OPTIONS: dict[str, Any] = {"compression": "zstd", "use_dictionary": list(S.STEP_KEY_COLUMNS)}
-
-
-def frames_columns(entry: dict[str, Any]) -> list[str]:
-    """The heavy columns of a file, held in its frames part (none in a store of format 1)."""
-    frames = entry.get("frames")
-    return list(frames["columns"]) if frames else []
 
 
 def row_group_bounds(pf: pq.ParquetFile) -> list[int]:
@@ -69,7 +64,7 @@ def beside(light: pa.Table, heavy: pa.Table, where: Path) -> pa.Table:
     return light
 
 
-def iter_file_steps(resolve: Callable[[str], Path], entry: dict[str, Any], specs: dict[str, S.ColumnSpec],
+def iter_file_steps(resolve: Callable[[str], Path], entry: FileEntry, specs: dict[str, S.ColumnSpec],
                     columns: Sequence[str] | None = None,
                     episodes: Sequence[int] | None = None) -> Iterator[pa.Table]:
     """One file's steps in order, in tables of whole episodes, the named columns from wherever they live.
@@ -77,20 +72,20 @@ def iter_file_steps(resolve: Callable[[str], Path], entry: dict[str, Any], specs
     Holds at most one row group of each part (of the columns asked for): the tables are cut at every
     row-group boundary of either part, and both parts cut only between episodes.
     """
-    light = pq.ParquetFile(resolve(entry["part"]))
-    heavy_all = frames_columns(entry)
+    light = pq.ParquetFile(resolve(entry.part))
+    heavy_all = list(entry.frames_columns)
     if columns is None:
         columns = [c for c in light.schema_arrow.names if c not in S.STEP_KEY_COLUMNS] + heavy_all
     want = list(dict.fromkeys(c for c in columns if c not in S.STEP_KEY_COLUMNS))
     heavy_cols = [c for c in want if c in heavy_all]
     light_cols = [S.EPISODE, S.STEP, *(c for c in want if c not in heavy_all)]
-    frames = pq.ParquetFile(resolve(entry["frames"]["part"])) if heavy_cols else None
+    frames = pq.ParquetFile(resolve(entry.frames_part)) if heavy_cols else None
     cuts = row_group_bounds(light)
     if frames is not None:
         fcuts = row_group_bounds(frames)
         if fcuts[-1] != cuts[-1]:
             raise StoreError(f"frames part has {fcuts[-1]} rows, its steps part {cuts[-1]}",
-                             file=resolve(entry["frames"]["part"]))
+                             file=resolve(entry.frames_part))
         cuts = sorted(set(cuts) | set(fcuts))
     mask = None
     if episodes is not None:
@@ -106,7 +101,7 @@ def iter_file_steps(resolve: Callable[[str], Path], entry: dict[str, Any], specs
             heavy = frame_rows.rows(lo, hi)
             heavy = pa.table([heavy[S.EPISODE], *(from_blob(heavy[c], specs[c].arrow_type) for c in heavy_cols)],
                              names=[S.EPISODE, *heavy_cols])
-            table = beside(table, heavy, resolve(entry["frames"]["part"]))
+            table = beside(table, heavy, resolve(entry.frames_part))
         yield (table if keep is None else table.filter(keep)).select([S.EPISODE, S.STEP, *want])
 
 

@@ -42,8 +42,18 @@ def new_manifest() -> dict[str, Any]:
     }
 
 
+def converted_at(manifest: Mapping[str, Any]) -> str | None:
+    """When a file was last converted into the store (None: never)."""
+    return manifest.get("provenance", {}).get("converted_at")
+
+
 def new_task_manifest(env_name: str) -> dict[str, Any]:
     return {"env_name": env_name, "sources": {}, "files": [], "columns": {}, "rewards": {}, "selections": {}}
+
+
+#: the robomimic attributes a file entry keeps (encoded), which export writes back
+FILE_ATTR_KEYS = ("root_attrs", "data_attrs", "masks", "extra", "extra_attrs")
+_FILE_KEYS = ("name", "source", "part", "episodes", "steps", "bytes", "sha256", "frames")
 
 
 @dataclass(frozen=True)
@@ -58,13 +68,29 @@ class FileEntry:
     sha256: str | None = None
     frames_part: str | None = None
     frames_columns: tuple[str, ...] = ()
+    bytes: int | None = None  # the HDF5 file's size when converted
+    #: the encoded robomimic attributes (FILE_ATTR_KEYS) and any other key the entry was written with
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def of(cls, d: Mapping[str, Any]) -> FileEntry:
         frames = d.get("frames") or {}
         return cls(d["name"], d["source"], d["part"], int(d["episodes"]), int(d["steps"]), d.get("sha256"),
-                   frames.get("part"), tuple(frames.get("columns", ())), d)
+                   frames.get("part"), tuple(frames.get("columns", ())),
+                   None if d.get("bytes") is None else int(d["bytes"]),
+                   {k: v for k, v in d.items() if k not in _FILE_KEYS})
+
+    def to_dict(self) -> dict[str, Any]:
+        """The entry as the manifest holds it."""
+        d: dict[str, Any] = {"name": self.name, "source": self.source, "part": self.part,
+                             "episodes": self.episodes, "steps": self.steps}
+        if self.bytes is not None:
+            d["bytes"] = self.bytes
+        if self.sha256 is not None:
+            d["sha256"] = self.sha256
+        if self.frames_part is not None:
+            d["frames"] = {"part": self.frames_part, "columns": list(self.frames_columns)}
+        return {**d, **self.raw}
 
     @property
     def task(self) -> str:
@@ -77,7 +103,7 @@ class FileEntry:
 
     def attrs(self) -> dict[str, Any]:
         """The encoded robomimic attributes export writes back: root, data, masks, extra datasets."""
-        return {k: self.raw.get(k, {}) for k in ("root_attrs", "data_attrs", "masks", "extra", "extra_attrs")}
+        return {k: self.raw.get(k, {}) for k in FILE_ATTR_KEYS}
 
 
 @dataclass(frozen=True)
@@ -248,9 +274,9 @@ class ManifestEdits:
             files.remove(old)
         return None if old is None else FileEntry.of(old)
 
-    def add_file(self, task: str, entry: dict[str, Any]) -> None:
-        self._tm(task)["files"].append(entry)
-        if entry.get("frames"):
+    def add_file(self, task: str, entry: FileEntry) -> None:
+        self._tm(task)["files"].append(entry.to_dict())
+        if entry.frames_part is not None:
             self.manifest["format_version"] = S.FORMAT_VERSION  # an older store now holds a frames part
 
     def set_file_sha256(self, task: str, name: str, sha256: str | None) -> None:

@@ -30,8 +30,8 @@ from dtdata.errors import StoreError
 from dtdata.io import commit as C
 from dtdata.io import rebase as RB
 from dtdata.io.atomic import link_or_copy, partial_path, write_json_atomic, write_table_atomic
-from dtdata.io.layout import STEPS_WRITE_OPTIONS, frames_columns, iter_file_steps
-from dtdata.io.manifest import FileEntry, ManifestEdits, TaskMeta, new_manifest
+from dtdata.io.layout import STEPS_WRITE_OPTIONS, iter_file_steps
+from dtdata.io.manifest import FileEntry, ManifestEdits, TaskMeta, converted_at, new_manifest
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +93,7 @@ class Store:
     @property
     def converted_at(self) -> str | None:
         """When a file was last converted into the store (None: never)."""
-        return self.manifest.get("provenance", {}).get("converted_at")
+        return converted_at(self.manifest)
 
     def task(self, task: str) -> dict[str, Any]:
         """The task's raw manifest entry (the store's own layer; elsewhere `meta`)."""
@@ -117,25 +117,26 @@ class Store:
         return self.task_dir(task) / rest if rest else self.task_dir(task)
 
     def column_specs(self, task: str) -> dict[str, S.ColumnSpec]:
-        return {c: S.ColumnSpec.from_dict(d) for c, d in self.task(task)["columns"].items()}
+        return self.meta(task).columns
 
     def steps_schema(self, task: str) -> pa.Schema:
         """The union schema of a task's steps parts (pass it to readers: inference from one file drops columns)."""
         fields = [pa.field(S.EPISODE, pa.int64()), pa.field(S.STEP, pa.int32())]
         fields += [pa.field(c, spec.arrow_type) for c, spec in self.column_specs(task).items()]
-        for name in self.task(task)["rewards"]:
+        rewards = self.meta(task).rewards
+        for name in rewards:
             fields.append(pa.field(S.reward_column(name), pa.float64()))
-        if self.task(task)["rewards"]:
+        if rewards:
             fields.append(pa.field(S.SUCCESS, pa.bool_()))
         for name in self.meta(task).current_returns():  # stale return columns are not offered to readers
             fields += S.returns_fields(name)
         return pa.schema(fields)
 
-    def files(self, task: str, sources: Sequence[str] | None = None) -> list[dict[str, Any]]:
-        return [f for f in self.task(task)["files"] if sources is None or f["source"] in sources]
+    def files(self, task: str, sources: Sequence[str] | None = None) -> list[FileEntry]:
+        return self.meta(task).files(sources)
 
     def part_paths(self, task: str, sources: Sequence[str] | None = None) -> list[Path]:
-        return [self.resolve(f["part"]) for f in self.files(task, sources)]
+        return [self.resolve(f.part) for f in self.files(task, sources)]
 
     def episodes(self, task: str, columns: Sequence[str] | None = None):
         """The episodes table of a task as a polars DataFrame."""
@@ -181,7 +182,7 @@ class Store:
         cols = list(dict.fromkeys([S.EPISODE, S.STEP, *columns]))
         if not entries:
             return schema.empty_table().select(cols)
-        if any(set(cols) & set(frames_columns(e)) for e in entries):
+        if any(set(cols) & set(e.frames_columns) for e in entries):
             tables = [t for e in entries for t in self.iter_file_steps(e, cols[2:], episodes=episodes)]
             return pa.concat_tables(tables) if tables else schema.empty_table().select(cols)
         target = pa.schema([schema.field(c) for c in cols])
@@ -191,7 +192,7 @@ class Store:
         # leaves threads that abort the interpreter at exit ("terminate called without an active exception",
         # about one process in three; tests/test_store_exit.py).
         for entry in entries:
-            table = _read_part(self.resolve(entry["part"]), cols, wanted)
+            table = _read_part(self.resolve(entry.part), cols, wanted)
             if table is not None:
                 tables.append(_conform(table, target))
         return pa.concat_tables(tables) if tables else target.empty_table()
@@ -213,7 +214,7 @@ class Store:
         `columns=None`, of a file with frames): `iter_file_steps`.
         """
         entry = self._entry_of(str(part))
-        heavy = frames_columns(entry) if entry is not None else []
+        heavy = entry.frames_columns if entry is not None else ()
         if heavy and (columns is None or set(columns) & set(heavy)):
             yield from self.iter_file_steps(entry, columns)
             return
@@ -221,23 +222,17 @@ class Store:
         for i in range(pf.num_row_groups):
             yield pf.read_row_group(i, columns=list(columns) if columns else None)
 
-    def iter_file_steps(self, entry: FileEntry | dict[str, Any], columns: Sequence[str] | None = None, *,
+    def iter_file_steps(self, entry: FileEntry, columns: Sequence[str] | None = None, *,
                         episodes: Sequence[int] | None = None) -> Iterator[pa.Table]:
         """One file's steps in order, in tables of whole episodes, the named columns from wherever they live.
 
         Holds at most one row group of each part (of the columns asked for): see `layout.iter_file_steps`.
         """
-        if isinstance(entry, FileEntry):
-            entry = dict(entry.raw)
-        specs = self.column_specs(entry["part"].split("/", 1)[0]) if frames_columns(entry) else {}
+        specs = self.column_specs(entry.task) if entry.frames_columns else {}
         yield from iter_file_steps(self.resolve, entry, specs, columns, episodes)
 
-    def _entry_of(self, part: str) -> dict[str, Any] | None:
-        for tm in self.manifest["tasks"].values():
-            for entry in tm["files"]:
-                if entry["part"] == part:
-                    return entry
-        return None
+    def _entry_of(self, part: str) -> FileEntry | None:
+        return next((f for t in self.tasks for f in self.meta(t).files() if f.part == part), None)
 
     # --- writing ---------------------------------------------------------------------------------------
 
