@@ -4,7 +4,7 @@ of played episodes. Pure Python and numpy: no simulator, no torch (`make mutate`
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +28,28 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
 
 
 @dataclass(frozen=True)
+class EpisodeRow:
+    """One played episode as an evaluation records it (a row of eval.json's `rows`)."""
+
+    seed: int
+    success: bool
+    success_step: int | None  # 1-based step of the first success; None if never
+    length: int
+    ret: float  # the return of the reward the policy was trained on ("return" in eval.json)
+    target_return: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"seed": self.seed, "success": self.success, "success_step": self.success_step,
+                "length": self.length, "return": self.ret, "target_return": self.target_return}
+
+    @classmethod
+    def of(cls, d: Mapping[str, Any]) -> EpisodeRow:
+        step = d.get("success_step")
+        return cls(int(d["seed"]), bool(d["success"]), None if step is None else int(step), int(d["length"]),
+                   float(d["return"]), float(d.get("target_return", math.nan)))
+
+
+@dataclass(frozen=True)
 class EpisodeSummary:
     """What a set of played episodes says: counts, the success rate and its interval, returns and lengths."""
 
@@ -41,18 +63,18 @@ class EpisodeSummary:
     success_step_mean: float | None  # mean 1-based step of the first success, over the successful episodes
 
 
-def summarise_rows(rows: Sequence[dict[str, Any]]) -> EpisodeSummary:
-    """Rows with `success` (bool), `success_step` (1-based or None), `length` and `return`, one per episode."""
+def summarise_rows(rows: Sequence[EpisodeRow]) -> EpisodeSummary:
+    """The summary of played episodes, one row each."""
     n = len(rows)
     if n == 0:
         raise ValueError("no episodes to summarise")
-    returns = np.array([r["return"] for r in rows], dtype=np.float64)
-    wins = sum(bool(r["success"]) for r in rows)
-    steps = [r["success_step"] for r in rows if r["success"]]
+    returns = np.array([r.ret for r in rows], dtype=np.float64)
+    wins = sum(r.success for r in rows)
+    steps = [r.success_step for r in rows if r.success]
     return EpisodeSummary(
         episodes=n, successes=wins, success_rate=wins / n, success_ci95=wilson_interval(wins, n),
         return_mean=float(returns.mean()), return_std=float(returns.std()),
-        length_mean=float(np.mean([r["length"] for r in rows])),
+        length_mean=float(np.mean([r.length for r in rows])),
         success_step_mean=float(np.mean(steps)) if steps else None,
     )
 

@@ -233,7 +233,7 @@ def test_evaluate_on_ray_plays_the_same_episodes(ray_instance, reference, tmp_pa
     config = E.EvaluateConfig(out, episodes=2, horizon=8, seed=5, record=False)
     local = E.run(config)
     on_ray = E.run(replace(config, engine="ray", workers=2))
-    assert [r["return"] for r in on_ray.rows] == [r["return"] for r in local.rows]
+    assert [r.ret for r in on_ray.rows] == [r.ret for r in local.rows]
     assert on_ray.rows == local.rows
     with pytest.raises(ConfigError, match="--engine must be one of local, ray, got 'dask'"):
         E.EvaluateConfig(out, engine="dask")

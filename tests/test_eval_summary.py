@@ -41,11 +41,11 @@ def summary(tmp_path, rollouts) -> E.EvaluateResult:
 
 def test_episode_rows_count_successes_and_their_steps(rollouts):
     rows = [r.row() for r in rollouts]
-    assert [r["success"] for r in rows] == [True, False, True, False]
-    assert [r["success_step"] for r in rows] == [3, None, 6, None]
-    assert [r["length"] for r in rows] == [3, 5, 6, 2]
-    assert [r["return"] for r in rows] == [303.0, 2.5, 205.0, 4.0]
-    assert [r["seed"] for r in rows] == [7, 8, 9, 10]
+    assert [r.success for r in rows] == [True, False, True, False]
+    assert [r.success_step for r in rows] == [3, None, 6, None]
+    assert [r.length for r in rows] == [3, 5, 6, 2]
+    assert [r.ret for r in rows] == [303.0, 2.5, 205.0, 4.0]
+    assert [r.seed for r in rows] == [7, 8, 9, 10]
 
 
 def test_summary_counts_the_successes(tmp_path, rollouts):

@@ -85,8 +85,8 @@ def test_rollouts_are_a_store(evaluated, run_dir):
     assert set(tm["rewards"]) == set(R.REWARDS)
     episodes = store.episodes("lift")
     assert episodes["source"].to_list() == ["eval", "eval"]
-    assert episodes["length"].to_list() == [r["length"] for r in evaluated.rows]
-    assert episodes["return.semi_sparse"].to_list() == pytest.approx([r["return"] for r in evaluated.rows])
+    assert episodes["length"].to_list() == [r.length for r in evaluated.rows]
+    assert episodes["return.semi_sparse"].to_list() == pytest.approx([r.ret for r in evaluated.rows])
     assert [json.loads(m)["seed"] for m in episodes["ep_meta"]] == [3, 4]
     names = store.steps_schema("lift").names
     for col in ("obs.object", "action", "state", "reward", "done", "rtg", "reward.semi_sparse", "success"):
@@ -150,7 +150,7 @@ def test_target_return_as_a_number(run_dir, evaluated, tmp_path):
     shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json"))
     result = E.run(E.EvaluateConfig(copy, episodes=1, horizon=3, seed=3, target_return="123.5", record=False))
     assert result.rollouts is None and not (copy / "rollouts").exists()
-    assert result.target_return == 123.5 and result.rows[0]["target_return"] == 123.5
+    assert result.target_return == 123.5 and result.rows[0].target_return == 123.5
 
 
 def test_rollouts_do_not_depend_on_how_episodes_are_split(run_dir, tmp_path):
@@ -166,8 +166,8 @@ def test_rollouts_do_not_depend_on_how_episodes_are_split(run_dir, tmp_path):
         steps = Store.open(copy / "rollouts").read_steps("lift", ["episode", "step", "action", "rtg"])
         steps = steps.sort_by([("episode", "ascending"), ("step", "ascending")])
         played.append((result.rows, steps["action"].to_pylist(), steps["rtg"].to_pylist()))
-    assert [r["seed"] for r in played[0][0]] == [0, 1, 2]
-    assert max(r["length"] for r in played[0][0]) > 3  # past the context K = 3
+    assert [r.seed for r in played[0][0]] == [0, 1, 2]
+    assert max(r.length for r in played[0][0]) > 3  # past the context K = 3
     for other in played[1:]:
         assert other == played[0]  # rows (returns, lengths, successes), every action and return-to-go: ==
 

@@ -103,7 +103,7 @@ def test_episode_ends_at_its_first_success(played):
     assert ep.success_step == first and ep.length == first and len(actor.windows) == first
     assert ep.success == [False] * (first - 1) + [True]
     row = ep.row()
-    assert row["success"] and row["success_step"] == first and row["length"] == first
+    assert row.success and row.success_step == first and row.length == first
     np.testing.assert_array_equal(np.stack(ep.actions), actions[:first])
 
 

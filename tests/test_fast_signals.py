@@ -89,7 +89,7 @@ def test_replay_with_fast_path_equals_robosuite_path(kind, generated, processed,
             assert np.array_equal(a.signals[name], b.signals[name]), (kind, ep.episode, name)
         assert a.fidelity == b.fidelity, (kind, ep.episode)
         if ep.recorded_obs:
-            assert a.fidelity["obs_mode"] != "diverged"
+            assert a.fidelity.obs_mode != "diverged"
 
 
 def test_task_without_fast_path_reads_robosuite(replayers):

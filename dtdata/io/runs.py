@@ -21,6 +21,7 @@ from typing import Any
 
 from dtdata.errors import InputError
 from dtdata.io.atomic import write_json_atomic
+from dtdata.stats import EpisodeRow
 
 RUN_FILE = "run.json"
 EVAL_FILE = "eval.json"
@@ -123,6 +124,7 @@ class EvalRecord:
     return_std: float
     target_return: float
     success_step_mean: float | None
+    rows: tuple[EpisodeRow, ...] = ()  # one per played episode
     raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
@@ -135,7 +137,8 @@ class EvalRecord:
             ev = json.loads(path.read_text())
             return cls(int(ev["episodes"]), int(ev["successes"]), float(ev["success_rate"]),
                        tuple(ev["success_ci95"]), float(ev["return_mean"]), float(ev["return_std"]),
-                       float(ev["target_return"]), ev.get("success_step_mean"), ev)
+                       float(ev["target_return"]), ev.get("success_step_mean"),
+                       tuple(EpisodeRow.of(r) for r in ev.get("rows", ())), ev)
         except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             raise InputError(f"is not an evaluation written by `dtdata evaluate` ({exc})", file=path) from None
 

@@ -102,8 +102,8 @@ def seed_groups(records: list[tuple[Path, RunRecord, EvalRecord | None]]) -> lis
             dupes = sorted(str(p) for p, info, _ in members if seeds.count(int(info.config.get("seed", 0))) > 1)
             raise InputError(f"runs {', '.join(dupes)} are the same configuration with the same seed: "
                              "compare one of them", file=members[0][0])
-        successes = [[bool(r["success"]) for r in ev.raw.get("rows", [])] for _, _, ev in members]
-        returns = [[float(r["return"]) for r in ev.raw.get("rows", [])] for _, _, ev in members]
+        successes = [[r.success for r in ev.rows] for _, _, ev in members]
+        returns = [[r.ret for r in ev.rows] for _, _, ev in members]
         if any(not s for s in successes):
             raise InputError("eval.json has no per-episode rows; evaluate the run again", file=members[0][0])
         out.append(GroupRow(name=members[0][1].name or members[0][0].name,

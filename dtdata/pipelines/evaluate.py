@@ -38,8 +38,8 @@ from dtdata.io.runs import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE, RunRecord, write_e
 from dtdata.io.store import Store
 from dtdata.progress import Progress
 from dtdata.sim.env import check_obs_mode
-from dtdata.sim.rollout import RolloutSpec, rollout_seeds
-from dtdata.stats import summarise_rows, wilson_interval
+from dtdata.sim.rollout import EpisodeRollout, RolloutSpec, rollout_seeds
+from dtdata.stats import EpisodeRow, summarise_rows, wilson_interval
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,7 @@ class EvaluateResult:
     target_return: float
     horizon: int
     seconds: float
-    rows: list[dict[str, Any]] = field(default_factory=list)
+    rows: list[EpisodeRow] = field(default_factory=list)
     obs_mode: str = "robomimic"  # the observation semantics the policy was fed
     obs_mode_from: str = "default"  # where it came from: "fidelity" (of the training sources), "config", "default"
     success_step_mean: float | None = None  # mean 1-based step of the first success, over the successful episodes
@@ -107,7 +107,7 @@ class EvaluateResult:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d.update(run_dir=str(self.run_dir), eval_path=str(self.eval_path),
-                 rollouts=None if self.rollouts is None else str(self.rollouts))
+                 rollouts=None if self.rollouts is None else str(self.rollouts), rows=[r.to_dict() for r in self.rows])
         return d
 
 
@@ -218,12 +218,12 @@ def reward_params(definition: dict[str, Any]) -> R.RewardParams:
                           base=str(definition.get("base", R.DEFAULT_BASE)))
 
 
-def _play(spec: Any, config: EvaluateConfig, progress: Progress | None) -> list[Any]:
+def _play(spec: RolloutSpec, config: EvaluateConfig, progress: Progress | None) -> list[EpisodeRollout]:
     seeds = [config.seed + i for i in range(config.episodes)]
     size = max(1, min(config.envs_per_worker, math.ceil(len(seeds) / config.workers)))
     chunks = [seeds[i : i + size] for i in range(0, len(seeds), size)]
     engine = get_engine(config.engine, workers=min(config.workers, len(chunks)), address=config.address)
-    out: list[Any] = []
+    out: list[EpisodeRollout] = []
     if progress:
         progress("evaluate", 0, len(seeds))
     for played in engine.map(rollout_seeds, chunks, args=(spec,)):
@@ -233,7 +233,7 @@ def _play(spec: Any, config: EvaluateConfig, progress: Progress | None) -> list[
     return out
 
 
-def summarise(config: EvaluateConfig, spec: Any, rollouts: list[Any], rollouts_path: Path | None,
+def summarise(config: EvaluateConfig, spec: RolloutSpec, rollouts: list[EpisodeRollout], rollouts_path: Path | None,
               seconds: float, obs_mode_from: str = "default") -> EvaluateResult:
     rows = [r.row() for r in rollouts]
     s = summarise_rows(rows)
@@ -265,7 +265,7 @@ def _eval_json(result: EvaluateResult, config: EvaluateConfig, run_info: RunReco
     }
 
 
-def write_rollouts(run_dir: Path, task: str, spec: Any, rollouts: list[Any]) -> Path:
+def write_rollouts(run_dir: Path, task: str, spec: RolloutSpec, rollouts: list[EpisodeRollout]) -> Path:
     """The rollouts as a store at RUN_DIR/rollouts, replacing an older one only once the new one is complete."""
     from dtdata.pipelines import quality as quality_pipeline
 
@@ -286,7 +286,7 @@ def write_rollouts(run_dir: Path, task: str, spec: Any, rollouts: list[Any]) -> 
     return final
 
 
-def _write_hdf5(path: Path, spec: Any, rollouts: list[Any]) -> Path:
+def _write_hdf5(path: Path, spec: RolloutSpec, rollouts: list[EpisodeRollout]) -> Path:
     from dtdata.io import robomimic as rm
 
     names = [f"demo_{i}" for i in range(len(rollouts))]
@@ -305,7 +305,7 @@ def _write_hdf5(path: Path, spec: Any, rollouts: list[Any]) -> Path:
     return rm.write_file(path, meta, demos)
 
 
-def _demo(name: str, r: Any) -> Any:
+def _demo(name: str, r: EpisodeRollout) -> Any:
     from dtdata.io.robomimic import Demo
 
     success = np.asarray(r.success, bool)
@@ -323,7 +323,8 @@ def _demo(name: str, r: Any) -> Any:
                 datasets=datasets)
 
 
-def _convert_rollouts(h5: Path, store_path: Path, task: str, spec: Any, rollouts: list[Any]) -> None:
+def _convert_rollouts(h5: Path, store_path: Path, task: str, spec: RolloutSpec,
+                      rollouts: list[EpisodeRollout]) -> None:
     """Convert the rollouts file as source `eval` and add the rewards computed online, in one transaction."""
     import pyarrow as pa
 

@@ -36,7 +36,7 @@ from dtdata.progress import Progress
 from dtdata.runner import Shard
 from dtdata.sim import observe as O
 from dtdata.sim.observe import ORIENTATION, EpisodeObs, EpisodeStates, ObsRequest
-from dtdata.sim.replay import FIDELITY_KEYS
+from dtdata.sim.replay import FIDELITY_KEYS, OBS_ERR
 
 log = logging.getLogger(__name__)
 
@@ -267,8 +267,8 @@ def _update_fidelity(txn: Transaction, task: str, config: ObsRequest, keys: list
     n = eps.num_rows
     cols: dict[str, pa.Array] = {S.EPISODE: eps[S.EPISODE], S.FIDELITY_PREFIX + "obs_mode": pa.array([config.mode] * n)}
     for key in set(FIDELITY_KEYS) & set(keys):
-        if S.FIDELITY_PREFIX + f"obs_err.{key}" in eps.column_names:
-            cols[S.FIDELITY_PREFIX + f"obs_err.{key}"] = pa.array(np.zeros(n))
+        if S.FIDELITY_PREFIX + OBS_ERR + key in eps.column_names:
+            cols[S.FIDELITY_PREFIX + OBS_ERR + key] = pa.array(np.zeros(n))
     if config.mode == "fresh" and S.FIDELITY_PREFIX + "obs_lag" in eps.column_names:
         cols[S.FIDELITY_PREFIX + "obs_lag"] = pa.array(np.zeros(n))
     if S.FIDELITY_PREFIX + "diverged" in eps.column_names:

@@ -30,7 +30,7 @@ from dtdata.progress import Progress
 from dtdata.sim import replay as RP
 from dtdata.sim import workers
 from dtdata.sim.env import versions
-from dtdata.sim.replay import EpisodeSignals
+from dtdata.sim.replay import EpisodeSignals, Fidelity
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -177,7 +177,7 @@ def _shard_result(results: list[EpisodeSignals], defs: dict, params: R.RewardPar
     cols = {S.reward_column(n): pa.array(np.concatenate([R.get(n).compute(r.signals, params) for r in results]))
             for n in defs}
     cols[S.SUCCESS] = pa.array(np.concatenate([r.signals["success"] for r in results]))
-    return pa.table(cols), {"fidelity": [{"episode": r.episode, **r.fidelity} for r in results]}
+    return pa.table(cols), {"fidelity": [{"episode": r.episode, **r.fidelity.to_row()} for r in results]}
 
 
 def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:
@@ -185,33 +185,34 @@ def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:
     cols: dict[str, Any] = {"episode": pa.array([r["episode"] for r in rows], pa.int64())}
     for k in keys:
         cols[S.FIDELITY_PREFIX + k] = pa.array([r.get(k) for r in rows])
-    errs = [max((v for k, v in r.items() if k.startswith("obs_err.")), default=0.0) for r in rows]
+    errs = [Fidelity.of_row(r).worst_obs_err for r in rows]
     cols[S.FIDELITY_PREFIX + "diverged"] = pa.array([e > DIVERGED_TOL for e in errs])
     return pa.table(cols)
 
 
 def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, seconds: float,
                config: RelabelConfig, names: dict[int, tuple[str, str]], resumed: int) -> TaskSummary:
-    obs_keys = sorted({k for r in rows for k in r if k.startswith("obs_err.")})
-    max_err = {k.removeprefix("obs_err."): max(r.get(k, 0.0) for r in rows) for k in obs_keys}
-    worst = {r["episode"]: max((v for k, v in r.items() if k.startswith("obs_err.")), default=0.0) for r in rows}
+    found = {int(r["episode"]): Fidelity.of_row(r) for r in rows}
+    obs_keys = sorted({k for f in found.values() for k in f.obs_err})
+    max_err = {k: max(f.obs_err.get(k, 0.0) for f in found.values()) for k in obs_keys}
+    worst = {ep: f.worst_obs_err for ep, f in found.items()}
     if config.strict is not None:
         over = [(e, v) for e, v in worst.items() if v > config.strict]
         if over:
             ep, v = max(over, key=lambda x: x[1])
-            row = next(r for r in rows if r["episode"] == ep)
-            key = max((k for k in row if k.startswith("obs_err.")), key=lambda k: row[k])
+            errs = found[ep].obs_err
+            key = max(errs, key=lambda k: errs[k])
             file, demo = names[ep]
             raise SimulationError(
                 f"replay deviates from the recording by {v:.3g} > --strict {config.strict:g} "
-                f"({len(over)} episodes over)", file=file, episode=demo, field="obs/" + key.removeprefix("obs_err.")
+                f"({len(over)} episodes over)", file=file, episode=demo, field="obs/" + key
             )
     return TaskSummary(
         task=task, rewards=rewards, up_to_date=False, episodes=len(rows), resumed_shards=resumed,
         states=int(eps["length"].sum()),
         seconds=seconds, diverged=sum(v > DIVERGED_TOL for v in worst.values()), max_obs_err=max_err,
-        reward_mismatch_episodes=sum(1 for r in rows if r.get("reward_mismatch", 0) > 0),
-        done_mismatch_episodes=sum(1 for r in rows if r.get("done_mismatch", 0) > 0),
+        reward_mismatch_episodes=sum(1 for f in found.values() if (f.reward_mismatch or 0) > 0),
+        done_mismatch_episodes=sum(1 for f in found.values() if (f.done_mismatch or 0) > 0),
     )
 
 

@@ -13,7 +13,8 @@ instead of a full compile and env reset; only the observations that fidelity com
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,7 @@ log = logging.getLogger(__name__)
 #: (compared up to sign: q and -q are the same rotation)
 FIDELITY_KEYS = ("robot0_eef_pos", "object")
 OBJECT_QUATERNIONS = {"lift": [slice(3, 7)], "can": [slice(3, 7), slice(10, 14)]}
+OBS_ERR = "obs_err."  # a fidelity row's per-key observation errors: `obs_err.<key>`
 OBS_TOL = 1e-3  # recorded obs further than this from both semantics: the replay diverged from the recording
 
 
@@ -47,10 +49,48 @@ class EpisodeInput:
 
 
 @dataclass(frozen=True)
+class Fidelity:
+    """What replaying an episode found against its recording (None where nothing was checked).
+
+    `obs_mode`: the observation semantics the recorded obs follow (`classify_obs`); `obs_err`: per obs key, the
+    worst state's error against that mode; `obs_lag`: how far robomimic's single-pass reads stand from the
+    state's own; `reward_mismatch` / `done_mismatch`: steps whose recorded reward / done disagree with the
+    replayed success (the last step apart: `final_reward_mismatch`).
+    """
+
+    obs_mode: str | None = None
+    obs_err: Mapping[str, float] = field(default_factory=dict)
+    obs_lag: float | None = None
+    reward_mismatch: int | None = None
+    final_reward_mismatch: int | None = None
+    done_mismatch: int | None = None
+
+    @property
+    def worst_obs_err(self) -> float:
+        return max(self.obs_err.values(), default=0.0)
+
+    def to_row(self) -> dict[str, Any]:
+        """The record as the store's `fidelity.<check>` columns name it (`obs_err.<key>` per key), checked
+        fields only."""
+        row: dict[str, Any] = {} if self.obs_mode is None else {"obs_mode": self.obs_mode}
+        row.update({f"{OBS_ERR}{k}": v for k, v in self.obs_err.items()})
+        for name in ("obs_lag", "reward_mismatch", "final_reward_mismatch", "done_mismatch"):
+            if getattr(self, name) is not None:
+                row[name] = getattr(self, name)
+        return row
+
+    @classmethod
+    def of_row(cls, row: Mapping[str, Any]) -> Fidelity:
+        return cls(row.get("obs_mode"), {k.removeprefix(OBS_ERR): v for k, v in row.items() if k.startswith(OBS_ERR)},
+                   row.get("obs_lag"), row.get("reward_mismatch"), row.get("final_reward_mismatch"),
+                   row.get("done_mismatch"))
+
+
+@dataclass(frozen=True)
 class EpisodeSignals:
     episode: int
     signals: dict[str, np.ndarray]  # name -> [N]; "success" always
-    fidelity: dict[str, Any]
+    fidelity: Fidelity
 
 
 class Replayer:
@@ -149,24 +189,24 @@ class Replayer:
         return err
 
     def _fidelity(self, ep: EpisodeInput, success: np.ndarray,
-                  obs_err: dict[str, dict[str, float]] | None) -> dict[str, Any]:
-        out: dict[str, Any] = classify_obs(obs_err) if obs_err is not None else {}
+                  obs_err: dict[str, dict[str, float]] | None) -> Fidelity:
+        out = classify_obs(obs_err) if obs_err is not None else Fidelity()
         last = success.shape[0] - 1
         if ep.recorded_reward is not None:
             wrong = (np.asarray(ep.recorded_reward) >= 1.0 - 1e-9) != success
-            out["reward_mismatch"] = int(np.count_nonzero(wrong[:last]))
             # robomimic's extraction steps the last action without bringing the controller up to date with the
             # restored state, so its last reward can disagree with the true s_N: counted apart, never flagged
-            out["final_reward_mismatch"] = int(wrong[last])
+            out = replace(out, reward_mismatch=int(np.count_nonzero(wrong[:last])),
+                          final_reward_mismatch=int(wrong[last]))
         if ep.recorded_done is not None:
             done = np.asarray(ep.recorded_done).astype(bool)
             # any done is allowed on the last step (robomimic's done modes 1 and 2 mark it), otherwise only
             # on a success
-            out["done_mismatch"] = int(np.count_nonzero((done & ~success)[:last]))
+            out = replace(out, done_mismatch=int(np.count_nonzero((done & ~success)[:last])))
         return out
 
 
-def classify_obs(err: dict[str, dict[str, float]], tol: float = OBS_TOL) -> dict[str, Any]:
+def classify_obs(err: dict[str, dict[str, float]], tol: float = OBS_TOL) -> Fidelity:
     """Which semantics the recorded observations follow, and the error against it, from the per-mode errors.
 
     `obs_mode` is the mode (sim.env.OBS_MODES) with the smaller worst error, `robomimic` on a tie (on Lift
@@ -177,10 +217,8 @@ def classify_obs(err: dict[str, dict[str, float]], tol: float = OBS_TOL) -> dict
     """
     worst = {m: max(e.values(), default=0.0) for m, e in err.items()}
     mode = min(("robomimic", "fresh"), key=lambda m: worst[m])
-    out: dict[str, Any] = {"obs_mode": mode if worst[mode] <= tol else "diverged"}
-    out.update({f"obs_err.{k}": v for k, v in err[mode].items()})
-    out["obs_lag"] = worst["fresh"] if mode == "robomimic" else 0.0
-    return out
+    return Fidelity(obs_mode=mode if worst[mode] <= tol else "diverged", obs_err=dict(err[mode]),
+                    obs_lag=worst["fresh"] if mode == "robomimic" else 0.0)
 
 
 # --- process-pool entry points (one Replayer per worker process and env_args, built on first use) ---

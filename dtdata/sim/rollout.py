@@ -30,6 +30,7 @@ from dtdata import rewards as R
 from dtdata.learn.prompts import PromptWindows, attach
 from dtdata.learn.windows import RolloutContext
 from dtdata.sim import memory, workers
+from dtdata.stats import EpisodeRow
 
 log = logging.getLogger(__name__)
 
@@ -86,9 +87,8 @@ class EpisodeRollout:
     def signals(self) -> dict[str, np.ndarray]:
         return {R.SIGNAL_SUCCESS: np.asarray(self.success, bool), R.SIGNAL_DENSE: np.asarray(self.dense, np.float64)}
 
-    def row(self) -> dict[str, Any]:
-        return {"seed": self.seed, "success": self.succeeded, "success_step": self.success_step,
-                "length": self.length, "return": self.ret, "target_return": self.target_return}
+    def row(self) -> EpisodeRow:
+        return EpisodeRow(self.seed, self.succeeded, self.success_step, self.length, self.ret, self.target_return)
 
 
 def rollout_seeds(spec: RolloutSpec, seeds: list[int], *, actor: Any = None) -> list[EpisodeRollout]:
