@@ -306,14 +306,14 @@ def info(
     out.print(_table(f"{result.kind} {result.path}", ["task", "source", "files", "episodes", "steps", "mean length",
                                                        "success"], rows))
     out.print(_table("columns", ["column", "dataset", "dtype", "shape"],
-                     [[c, d["dataset"], d["dtype"], d["shape"]] for c, d in result.columns.items()]))
+                     [[c, d.dataset, d.dtype, list(d.shape)] for c, d in result.columns.items()]))
     if result.filter_keys:
         out.print(_table("filter keys", ["name", "episodes"], [[k, v] for k, v in result.filter_keys.items()]))
     rewards = [[t, name, json.dumps(p)] for t, r in result.rewards.items() for name, p in r.items()]
     out.print(_table("rewards", ["task", "reward", "definition"], rewards) if rewards else "rewards: as recorded only")
     if result.selections:
         out.print(_table("selections", ["name", "episodes", "steps", "definition"], [
-            [k, v.get("episodes"), v.get("steps"), v.get("definition") + (f" (stale: {v['stale']})" if v.get("stale") else "")]
+            [k, v.episodes, v.steps, v.definition + (f" (stale: {result.stale[k]})" if k in result.stale else "")]
             for k, v in result.selections.items()
         ]))
 

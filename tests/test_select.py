@@ -257,7 +257,7 @@ def test_cli_select_and_info(store):
     doc = json.loads(res.stdout)
     assert doc["name"] == "top30-steps" and doc["tasks"][0]["steps"] <= 0.3 * 83
     result = info.run(info.InfoConfig(store))
-    assert result.selections["lift/top30-steps"]["episodes"] == doc["tasks"][0]["episodes"]
+    assert result.selections["lift/top30-steps"].episodes == doc["tasks"][0]["episodes"]
     res = runner.invoke(app, ["info", str(store)], env={"COLUMNS": "250"})
     assert res.exit_code == 0, res.output
     row = next(line for line in res.stdout.splitlines() if "lift/top30-steps" in line)

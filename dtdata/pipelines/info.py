@@ -11,7 +11,7 @@ import numpy as np
 from dtdata import schemas as S
 from dtdata.errors import InputError
 from dtdata.io import robomimic as rm
-from dtdata.io.manifest import selection_stale_reason
+from dtdata.io.manifest import SelectionRecord, selection_stale_reason
 from dtdata.io.store import Store
 from dtdata.pipelines.convert import detect_source
 
@@ -37,15 +37,21 @@ class InfoResult:
     path: Path
     kind: str  # "store" | "hdf5"
     sources: list[SourceInfo]
-    columns: dict[str, dict[str, Any]]  # task/column -> {dataset, dtype, shape}
+    columns: dict[str, S.ColumnSpec]  # task/column -> its dataset, dtype and per-step shape
     filter_keys: dict[str, int]  # mask name -> episodes
     rewards: dict[str, dict[str, Any]]  # task -> reward name -> parameters
-    selections: dict[str, dict[str, Any]] = field(default_factory=dict)  # task/name -> episodes, steps, definition
+    selections: dict[str, SelectionRecord] = field(default_factory=dict)  # task/name -> the selection
     env: dict[str, str] = field(default_factory=dict)  # task -> env_name
+    stale: dict[str, str] = field(default_factory=dict)  # task/name of a stale selection -> why
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        d.pop("stale")
         d["path"] = str(self.path)
+        d["columns"] = {k: {"dataset": c.dataset, "dtype": c.dtype, "shape": list(c.shape)}
+                        for k, c in self.columns.items()}
+        d["selections"] = {k: {**sel.to_dict(), **({"stale": self.stale[k]} if k in self.stale else {})}
+                           for k, sel in self.selections.items()}
         return d
 
 
@@ -72,10 +78,8 @@ def _file_info(path: Path) -> InfoResult:
             if "rewards" in f:
                 successes.append(bool((f["rewards"] >= 1.0).any()))
         first = reader.describe_demo(meta.demo_names[0])
-    columns = {
-        f"{task}/{S.column_for_dataset(p)}": {"dataset": p, "dtype": dt, "shape": list(shape[1:])}
-        for p, (shape, dt) in sorted(first.items())
-    }
+    columns = {f"{task}/{S.column_for_dataset(p)}": S.ColumnSpec(S.column_for_dataset(p), p, dt, tuple(shape[1:]))
+               for p, (shape, dt) in sorted(first.items())}
     info = SourceInfo(
         task, source, [path.name], len(lengths), int(sum(lengths)), float(np.mean(lengths)),
         float(np.mean(successes)) if successes else None,
@@ -86,10 +90,11 @@ def _file_info(path: Path) -> InfoResult:
 
 def _store_info(store: Store) -> InfoResult:
     sources: list[SourceInfo] = []
-    columns: dict[str, dict[str, Any]] = {}
+    columns: dict[str, S.ColumnSpec] = {}
     masks: dict[str, int] = {}
     rewards: dict[str, dict[str, Any]] = {}
-    selections: dict[str, dict[str, Any]] = {}
+    selections: dict[str, SelectionRecord] = {}
+    stale: dict[str, str] = {}
     env: dict[str, str] = {}
     for task in store.tasks:
         meta = store.meta(task)
@@ -102,13 +107,14 @@ def _store_info(store: Store) -> InfoResult:
             sources.append(
                 SourceInfo(task, src, files, sub.height, int(sub["length"].sum()), float(sub["length"].mean()), succ)
             )
-        for col, spec in meta.columns.items():
-            columns[f"{task}/{col}"] = {"dataset": spec.dataset, "dtype": spec.dtype, "shape": list(spec.shape)}
+        columns.update({f"{task}/{col}": spec for col, spec in meta.columns.items()})
         for keys in eps["filter_keys"].to_list():
             for k in keys:
                 masks[k] = masks.get(k, 0) + 1
         rewards[task] = meta.rewards
         for name, sel in meta.selections.items():
-            stale = selection_stale_reason(meta, name)
-            selections[f"{task}/{name}"] = {**sel.to_dict(), **({"stale": stale} if stale else {})}
-    return InfoResult(store.path, "store", sources, columns, dict(sorted(masks.items())), rewards, selections, env)
+            selections[f"{task}/{name}"] = sel
+            if why := selection_stale_reason(meta, name):
+                stale[f"{task}/{name}"] = why
+    return InfoResult(store.path, "store", sources, columns, dict(sorted(masks.items())), rewards, selections, env,
+                      stale)
