@@ -14,6 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from dtdata.engines import ENGINE_HELP
 from dtdata.errors import ConfigError, DtdataError
 from dtdata.io import digest
 from dtdata.learn.distributed import world_from_env  # no torch: reads torchrun's environment
@@ -28,6 +29,8 @@ app = typer.Typer(
 )
 out = Console()
 err = Console(stderr=True)
+#: `--engine`'s help, from the engine registry
+ENGINE_CHOICES = "; ".join(f"{name} ({what})" for name, what in ENGINE_HELP.items()) + "."
 T = TypeVar("T")
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary instead of tables.")]
@@ -210,7 +213,7 @@ def relabel(
         "Semi-sparse H: the success bonus is max(H - t* - 1, 0) (--horizon is the older spelling)."))] = 500,
     base: Annotated[str, typer.Option(help="Semi-sparse base reward: dense, sparse or zero.")] = "dense",
     workers: Annotated[int, typer.Option(help="Worker processes, one env each.")] = 1,
-    engine: Annotated[str, typer.Option(help="local (process pool) or ray (a Ray cluster; needs the ray extra).")] = "local",
+    engine: Annotated[str, typer.Option(help=ENGINE_CHOICES)] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster address for --engine ray (default: RAY_ADDRESS, else a local Ray).")] = None,
     strict: Annotated[float | None, typer.Option(
         help="Fail if any episode's recomputed obs deviate from the recorded ones by more than this.")] = None,
@@ -259,7 +262,7 @@ def obs(
         help="robomimic (dataset_states_to_obs.py's single-pass reads) or fresh (every value of its own state).")] = "robomimic",
     next_obs: Annotated[bool, typer.Option("--next-obs", help="Also write next_obs.<key> (the observation of s_{t+1}).")] = False,
     workers: Annotated[int, typer.Option(help="Worker processes, one env (and renderer) each.")] = 1,
-    engine: Annotated[str, typer.Option(help="local (process pool) or ray (a Ray cluster; needs the ray extra).")] = "local",
+    engine: Annotated[str, typer.Option(help=ENGINE_CHOICES)] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster address for --engine ray.")] = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -612,7 +615,7 @@ def evaluate(
         "spelling)."))] = None,
     seed: Annotated[int, typer.Option(help="First env seed.")] = 0,
     record: Annotated[bool, typer.Option(help="Record the rollouts as a store in RUN_DIR/rollouts.")] = True,
-    engine: Annotated[str, typer.Option(help="local (process pool) or ray (rollouts on a Ray cluster).")] = "local",
+    engine: Annotated[str, typer.Option(help=f"Where the rollouts are played: {ENGINE_CHOICES}")] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster address for --engine ray (default: RAY_ADDRESS, else a local Ray).")] = None,
     prompt_from: Annotated[str | None, typer.Option(help=(
         "A prompted policy's demonstrations to prompt from (a source such as ph or mg, a filter key, a store "

@@ -18,7 +18,9 @@ from dtdata.engines import local as local_pool
 from dtdata.engines import ray as ray_pool
 from dtdata.errors import ConfigError
 
-ENGINES = ("local", "ray")
+#: engine name -> what it is, as `--engine`'s help lists them
+ENGINE_HELP = {"local": "a process pool on this machine", "ray": "a Ray cluster; needs the ray extra"}
+ENGINES = tuple(ENGINE_HELP)
 
 
 @dataclass(frozen=True)
@@ -48,19 +50,33 @@ class RayEngine:
 Engine = LocalEngine | RayEngine
 
 
+@dataclass(frozen=True)
+class EngineOptions:
+    """Where per-episode work runs: the engine's name, its worker count and a Ray address. Every command that
+    takes `--engine` / `--workers` / `--address` checks them here, once, when its config is made."""
+
+    name: str = "local"
+    workers: int = 1
+    address: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ConfigError(f"--workers must be an integer >= 1, got {self.workers!r}")
+        if self.name not in ENGINES:
+            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.name!r}")
+        if self.address is not None and self.name != "ray":
+            raise ConfigError("--address is for --engine ray")
+
+
 def get_engine(name: str, *, workers: int = 1, address: str | None = None, inherit: bool = False) -> Engine:
-    """The engine called `name`; a ConfigError for an unknown name, or for ray when it is not installed.
+    """The engine called `name`; a ConfigError for options `EngineOptions` refuses, or for ray when it is not
+    installed.
 
     `inherit` (local only) forks workers from this process: for work whose state is plain memory (MuJoCo
     models, numpy), never for torch or rendering contexts.
     """
-    if workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {workers}")
-    if name == "local":
-        if address is not None:
-            raise ConfigError("--address is for --engine ray")
-        return LocalEngine(workers, inherit)
-    if name == "ray":
-        ray_pool.require_ray()
-        return RayEngine(workers, address)
-    raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {name!r}")
+    options = EngineOptions(name, workers, address)
+    if options.name == "local":
+        return LocalEngine(options.workers, inherit)
+    ray_pool.require_ray()
+    return RayEngine(options.workers, options.address)

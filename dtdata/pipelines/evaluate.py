@@ -32,7 +32,7 @@ import numpy as np
 
 from dtdata import rewards as R
 from dtdata import schemas as S
-from dtdata.engines import ENGINES, get_engine
+from dtdata.engines import EngineOptions, get_engine
 from dtdata.errors import ConfigError, DtdataError, InputError
 from dtdata.io.runs import EVAL_FILE, ROLLOUTS_DIR, RUN_FILE, RunRecord, write_eval
 from dtdata.io.store import Store
@@ -68,12 +68,10 @@ class EvaluateConfig:
     def __post_init__(self) -> None:
         if self.obs_mode is not None:
             check_obs_mode(self.obs_mode)
-
-        if self.engine not in ENGINES:
-            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        EngineOptions(self.engine, self.workers, self.address)
         object.__setattr__(self, "run_dir", Path(self.run_dir))
         object.__setattr__(self, "target_return", parse_target_return(self.target_return))
-        for name in ("episodes", "workers", "envs_per_worker"):
+        for name in ("episodes", "envs_per_worker"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")

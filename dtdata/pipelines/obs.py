@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 import dtdata
 from dtdata import runner
 from dtdata import schemas as S
-from dtdata.engines import ENGINES
+from dtdata.engines import EngineOptions
 from dtdata.errors import ConfigError, DtdataError, SimulationError, StoreError
 from dtdata.io.frames import write_frames_part
 from dtdata.io.layout import to_blob
@@ -70,10 +70,7 @@ class ObsConfig:
                 raise ConfigError(f"{name} names a value twice")
         if any(k.endswith("_image") for k in self.keys or ()):
             raise ConfigError("--keys takes low-dim keys; camera frames come from --cameras")
-        if self.workers < 1:
-            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
-        if self.engine not in ENGINES:
-            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        EngineOptions(self.engine, self.workers, self.address)
         if self.shard_episodes < 1:
             raise ConfigError(f"shard_episodes must be >= 1, got {self.shard_episodes}")
 

@@ -21,7 +21,7 @@ import dtdata
 from dtdata import rewards as R
 from dtdata import runner
 from dtdata import schemas as S
-from dtdata.engines import ENGINES
+from dtdata.engines import EngineOptions
 from dtdata.errors import ConfigError, DtdataError, SimulationError
 from dtdata.io.manifest import FileEntry
 from dtdata.io.shards import ShardSet
@@ -56,10 +56,7 @@ class RelabelConfig:
             raise ConfigError("no reward to compute")
         for name in self.rewards:
             R.get(name)
-        if self.workers < 1:
-            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
-        if self.engine not in ENGINES:
-            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        EngineOptions(self.engine, self.workers, self.address)
         if self.shard_episodes < 1:
             raise ConfigError(f"shard_episodes must be >= 1, got {self.shard_episodes}")
         if self.strict is not None and self.strict < 0:

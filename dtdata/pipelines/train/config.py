@@ -14,6 +14,7 @@ from typing import Any
 
 from dtdata import rewards as R
 from dtdata import schemas as S
+from dtdata.engines import EngineOptions
 from dtdata.errors import ConfigError
 from dtdata.quality import episodes as Q
 from dtdata.quality.store import check_rank_by
@@ -86,8 +87,7 @@ class TrainPipelineConfig:
         for name in ("eval_episodes",):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 0, got {getattr(self, name)!r}")
-        if not isinstance(self.workers, int) or self.workers < 1:
-            raise ConfigError(f"--workers must be an integer >= 1, got {self.workers!r}")
+        EngineOptions(workers=self.workers)  # relabel's and evaluation's local workers
         if self.eval_horizon is not None and self.eval_horizon < 1:
             raise ConfigError(f"--horizon must be >= 1, got {self.eval_horizon}")
         if self.steps is not None and self.epochs is not None:
