@@ -40,7 +40,7 @@ def build_store(workdir: Path, episodes: int = 100, length: int = 200, seed: int
     h5 = make_file(workdir / "bench_mg.hdf5", n_demos=episodes, lengths=[length] * episodes, seed=seed)
     store_path = workdir / "store"
     shutil.rmtree(store_path, ignore_errors=True)
-    convert(ConvertConfig((h5,), store_path, "mg"))
+    convert(ConvertConfig((h5,), store_path, source="mg"))
     store = Store.open(store_path)
     task = store.only_task()
     rng = np.random.default_rng(seed)

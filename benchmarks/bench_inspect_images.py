@@ -82,7 +82,7 @@ def build_image_store(workdir: Path, episodes: int, length: int, frames: str = "
     h5 = rm.write_file(workdir / "image_ph.hdf5", meta, demos)
     store_path = workdir / "store"
     shutil.rmtree(store_path, ignore_errors=True)
-    convert(ConvertConfig((h5,), store_path, "ph"))
+    convert(ConvertConfig((h5,), store_path, source="ph"))
     return store_path
 
 

@@ -123,7 +123,8 @@ def convert(
     from dtdata.pipelines import convert as pipeline
 
     with _progress(not as_json) as progress:
-        result = _call(lambda: pipeline.run(pipeline.ConvertConfig(tuple(files), out_store, source, force=force), progress))
+        result = _call(lambda: pipeline.run(pipeline.ConvertConfig(tuple(files), out_store, source=source, force=force),
+                                            progress))
     rows = [
         {**f.__dict__, "steps_per_s": f.steps / f.seconds if f.seconds and not f.skipped else 0.0,
          "mb_per_s": f.bytes_read / 1e6 / f.seconds if f.seconds else 0.0}
@@ -168,8 +169,8 @@ def export(
 
     keys = tuple(k.strip() for k in state_keys.split(",")) if state_keys is not None else None
     result = _call(lambda: pipeline.run(pipeline.ExportConfig(
-        store, out_file, source, file, task, format, force, select, where, reward, keys, fps, task_text,
-        dataset_id=dataset_id)))
+        store, out=out_file, source=source, file=file, task=task, format=format, force=force, select=select,
+        where=where, reward=reward, state_keys=keys, fps=fps, task_text=task_text, dataset_id=dataset_id)))
     if format == "minari":
         summary = {"path": str(result.path), "dataset_id": result.dataset_id, "task": result.task,
                    "episodes": result.episodes, "steps": result.steps, "reward": result.reward,
@@ -226,8 +227,8 @@ def relabel(
 
     def go():
         config = pipeline.RelabelConfig(
-            store, pipeline.parse_rewards(reward), RewardParams(horizon, base), workers, engine, address,
-            strict=strict, fidelity=fidelity,
+            store, rewards=pipeline.parse_rewards(reward), params=RewardParams(horizon, base), workers=workers,
+            engine=engine, address=address, strict=strict, fidelity=fidelity,
         )
         with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
@@ -271,8 +272,9 @@ def obs(
     from dtdata.pipelines import obs as pipeline
 
     def go():
-        config = pipeline.ObsConfig(store, pipeline.parse_keys(keys), pipeline.parse_cameras(cameras), size, mode,
-                                    next_obs, workers, engine, address)
+        config = pipeline.ObsConfig(store, keys=pipeline.parse_keys(keys), cameras=pipeline.parse_cameras(cameras),
+                                    size=size, mode=mode, next_obs=next_obs, workers=workers, engine=engine,
+                                    address=address)
         with _progress(not as_json) as progress:
             return pipeline.run(config, progress)
 
@@ -370,7 +372,8 @@ def quality(
     from dtdata.quality import store as quality_store
 
     result = _call(lambda: pipeline.run(pipeline.QualityConfig(
-        store, tuple(reward or ()), task, tuple(score or ("auto",)), quality_store.parse_against(against))))
+        store, rewards=tuple(reward or ()), task=task, scores=tuple(score or ("auto",)),
+        against=quality_store.parse_against(against))))
     if as_json:
         _print_json(result.to_dict())
         return
@@ -414,8 +417,8 @@ def returns_(
     from dtdata.pipelines import returns as pipeline
     from dtdata.returns import ReturnParams
 
-    result = _call(lambda: pipeline.run(pipeline.ReturnsConfig(store, tuple(reward or ()), ReturnParams(gamma, n),
-                                                               task)))
+    result = _call(lambda: pipeline.run(pipeline.ReturnsConfig(store, rewards=tuple(reward or ()),
+                                                               params=ReturnParams(gamma, n), task=task)))
     if as_json:
         _print_json(result.to_dict())
         return
@@ -457,8 +460,8 @@ def select_episodes(
 
     src = None if sources is None else tuple(s.strip() for s in sources.split(",") if s.strip())
     result = _call(lambda: pipeline.run(pipeline.SelectConfig(
-        store, None if top is None else lib.parse_top(top), by, reward, name, where, src, tuple(mask or ()), task,
-        by_score,
+        store, top=None if top is None else lib.parse_top(top), by=by, reward=reward, name=name, where=where,
+        sources=src, masks=tuple(mask or ()), task=task, score=by_score,
     )))
     if as_json:
         _print_json(result.to_dict())

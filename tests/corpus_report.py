@@ -73,8 +73,8 @@ def measure(task: str, kind: str, path: Path, reference: dict[str, Path], work: 
     from tests.h5compare import differences
 
     store = work / f"{task}_{kind}"
-    convert(ConvertConfig((path,), store, "ph"))
-    export(ExportConfig(store, work / f"{task}_{kind}_back.hdf5"))
+    convert(ConvertConfig((path,), store, source="ph"))
+    export(ExportConfig(store, out=work / f"{task}_{kind}_back.hdf5"))
     exact = not differences(path, work / f"{task}_{kind}_back.hdf5")
     summary = relabel(RelabelConfig(store)).tasks[0]
     episodes = Store.open(store).episodes(task)

@@ -54,7 +54,7 @@ def image_store(tmp_path_factory):
 @pytest.fixture(scope="module")
 def exported(store, tmp_path_factory):
     out = tmp_path_factory.mktemp("lerobot-out") / "ds"
-    export(ExportConfig(store, out, format="lerobot", reward="semi-sparse", fps=10, task_text="lift the cube"))
+    export(ExportConfig(store, out=out, format="lerobot", reward="semi-sparse", fps=10, task_text="lift the cube"))
     return out
 
 
@@ -164,7 +164,7 @@ def test_episodes_carry_their_own_stats_as_lerobot_writes_them(exported, image_s
             np.testing.assert_allclose(eps[f"stats/{name}/q90"][i], np.quantile(mine, 0.9, axis=0), rtol=1e-12)
     assert eps["stats/frame_index/max"] == [[n - 1] for n in eps["length"]]
     out = tmp_path / "img"
-    export(ExportConfig(image_store, out, format="lerobot"))
+    export(ExportConfig(image_store, out=out, format="lerobot"))
     img_eps = pq.read_table(out / lr.EPISODES_PATH)
     frames = column_to_numpy(Store.open(image_store).read_steps("lift", ["obs.agentview_image"], episodes=[1])
                              .sort_by("step")["obs.agentview_image"], (32, 32, 3))
@@ -195,7 +195,7 @@ def test_reservoir_quantiles_stay_close_beyond_its_size():
 
 def test_where_and_select_choose_episodes(store, tmp_path):
     out = tmp_path / "ph"
-    export(ExportConfig(store, out, format="lerobot", where="source == 'mh' and percentile.dense >= 50"))
+    export(ExportConfig(store, out=out, format="lerobot", where="source == 'mh' and percentile.dense >= 50"))
     eps = pq.read_table(out / lr.EPISODES_PATH).to_pydict()
     want = Store.open(store).episodes("lift")
     want = want.filter((want["source"] == "mh") & (want["percentile.dense"] >= 50)).sort("episode")
@@ -203,7 +203,7 @@ def test_where_and_select_choose_episodes(store, tmp_path):
     assert _data(out).num_rows == sum(eps["length"])
     assert json.loads((out / lr.INFO_PATH).read_text())["features"]["next.reward"]["dtype"] == "float32"
     out2 = tmp_path / "train"
-    export(ExportConfig(store, out2, format="lerobot", select="valid", state_keys=("robot0_eef_pos",)))
+    export(ExportConfig(store, out=out2, format="lerobot", select="valid", state_keys=("robot0_eef_pos",)))
     eps2 = pq.read_table(out2 / lr.EPISODES_PATH).to_pydict()
     assert eps2["demo"] == ["demo_1", "demo_2", "demo_1"]  # the last demo of each file is in "valid"
     info = json.loads((out2 / lr.INFO_PATH).read_text())
@@ -215,7 +215,7 @@ def test_where_and_select_choose_episodes(store, tmp_path):
 
 def test_images_are_the_stored_frames_upright(image_store, tmp_path):
     out = tmp_path / "img"
-    export(ExportConfig(image_store, out, format="lerobot"))
+    export(ExportConfig(image_store, out=out, format="lerobot"))
     info = json.loads((out / lr.INFO_PATH).read_text())
     cams = ["observation.images.agentview", "observation.images.robot0_eye_in_hand"]
     hf = json.loads(pq.read_schema(out / "data/chunk-000/file-000.parquet").metadata[b"huggingface"])
@@ -256,7 +256,7 @@ def test_data_files_roll_over_and_episodes_point_at_theirs(tmp_path):
 
 def test_force_replaces_a_previous_export(store, tmp_path):
     out = tmp_path / "ds"
-    export(ExportConfig(store, out, format="lerobot", where="source == 'ph'"))
+    export(ExportConfig(store, out=out, format="lerobot", where="source == 'ph'"))
     result = runner.invoke(app, ["export", str(store), "--format", "lerobot", "--out", str(out)])
     assert result.exit_code == 2 and "--force" in result.stderr
     assert json.loads((out / lr.INFO_PATH).read_text())["total_episodes"] == 2
@@ -312,7 +312,7 @@ def test_a_failure_while_writing_leaves_no_output_and_keeps_the_old_one(image_st
     assert result.exit_code == 1 and result.stderr.startswith("error:") and len(result.stderr.splitlines()) == 1
     assert "frames part" in result.stderr
     assert not out.exists() and not any(out.parent.iterdir())
-    export(ExportConfig(image_store, out, format="lerobot"))
+    export(ExportConfig(image_store, out=out, format="lerobot"))
     before = snapshot(out)
     result = runner.invoke(app, ["export", str(broken), "--format", "lerobot", "--out", str(out), "--force"])
     assert result.exit_code == 1

@@ -47,7 +47,7 @@ def store(tmp_path_factory):
 @pytest.fixture(scope="module")
 def exported(store, tmp_path_factory):
     root = tmp_path_factory.mktemp("minari-out")
-    result = export(ExportConfig(store, root, format="minari", reward="semi-sparse"))
+    result = export(ExportConfig(store, out=root, format="minari", reward="semi-sparse"))
     return result
 
 
@@ -144,7 +144,7 @@ def test_cameras_are_raw_frames_in_a_dict_space(tmp_path):
     src = make_file(tmp / "plain.hdf5", 3, lengths=[4, 5, 3])
     path = convert(ConvertConfig((add_cameras(src, tmp / "lift_ph.hdf5", size=32),), tmp / "store")).store
     add_rewards(path, {}, {0: 3})
-    result = export(ExportConfig(path, tmp_path / "root", format="minari", reward="sparse", dataset_id="cams-v2"))
+    result = export(ExportConfig(path, out=tmp_path / "root", format="minari", reward="sparse", dataset_id="cams-v2"))
     assert result.path == tmp_path / "root" / "cams-v2"
     space = json.loads(_metadata(result.path)["observation_space"])["subspaces"]
     cam = space["agentview_image"]
@@ -187,7 +187,7 @@ def test_where_select_source_and_the_default_root(store, tmp_path, monkeypatch):
 
 def test_force_replaces_a_previous_export(store, tmp_path):
     root = tmp_path / "root"
-    export(ExportConfig(store, root, format="minari", where="source == 'ph'"))
+    export(ExportConfig(store, out=root, format="minari", where="source == 'ph'"))
     args = ["export", str(store), "--format", "minari", "--out", str(root)]
     result = runner.invoke(app, args)
     assert result.exit_code == 2 and "--force" in result.stderr
@@ -254,7 +254,7 @@ def test_a_failure_while_writing_leaves_no_output_and_keeps_the_old_one(store, t
     assert result.exit_code == 1 and result.stderr.startswith("error:") and len(result.stderr.splitlines()) == 1
     assert "6 of the 7 chosen episodes" in result.stderr
     assert not root.exists()
-    target = export(ExportConfig(store, root, format="minari")).path
+    target = export(ExportConfig(store, out=root, format="minari")).path
     before = snapshot(target)
     result = runner.invoke(app, [*args, "--force"])
     assert result.exit_code == 1

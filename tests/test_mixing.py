@@ -186,11 +186,11 @@ def test_parse_mix_errors(text, message):
 def stores(tmp_path):
     demos = make_store(tmp_path / "d", {"ph": [6, 5], "mg": [7, 5]})
     add_rewards(demos, {0: 1.0, 1: 2.0, 2: 0.5, 3: 0.25}, {0: 4, 1: 5})
-    returns(ReturnsConfig(demos, ("semi-sparse",)))
+    returns(ReturnsConfig(demos, rewards=("semi-sparse",)))
     run = tmp_path / "run"
     shutil.move(make_store(tmp_path / "r", {"mg": [4, 3, 6]}), run / "rollouts")
     add_rewards(run / "rollouts", {}, {})
-    returns(ReturnsConfig(run / "rollouts", ("semi-sparse",)))
+    returns(ReturnsConfig(run / "rollouts", rewards=("semi-sparse",)))
     return demos, run
 
 
@@ -249,5 +249,5 @@ def test_store_priority_errors(stores):
         mix_transitions([MixPart("demos", demos, 1.0)], priority="nope")
     with pytest.raises(StoreError, match=r"d/store/lift: 1: reward.dense: priority -2.0 is not a finite number"):
         add_rewards(demos_path, {0: 1.0, 1: [1.0, 1.0, -2.0, 1.0, 1.0]}, {})
-        returns(ReturnsConfig(demos_path, ("semi-sparse",)))
+        returns(ReturnsConfig(demos_path, rewards=("semi-sparse",)))
         mix_transitions([MixPart("demos", open_store(demos_path).select(), 1.0)], priority=S.reward_column("dense"))

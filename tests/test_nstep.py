@@ -110,7 +110,7 @@ def _expected(store_path, reward, gamma, n):
 
 
 def test_returns_columns_in_the_store(store):
-    result = run(ReturnsConfig(store, ("semi-sparse", "dense"), ReturnParams(0.9, 3)))
+    result = run(ReturnsConfig(store, rewards=("semi-sparse", "dense"), params=ReturnParams(0.9, 3)))
     assert {(t.reward, t.up_to_date) for t in result.tasks} == {("semi-sparse", False), ("dense", False)}
     for reward in ("semi-sparse", "dense"):
         sel, _, (g, r, b, d) = _expected(store, reward, 0.9, 3)
@@ -132,12 +132,12 @@ def test_returns_columns_in_the_store(store):
 
 
 def test_unchanged_parameters_are_not_recomputed_and_new_ones_replace(store):
-    run(ReturnsConfig(store, ("dense",), ReturnParams(0.9, 3)))
+    run(ReturnsConfig(store, rewards=("dense",), params=ReturnParams(0.9, 3)))
     before = Store.open(store).manifest
-    again = run(ReturnsConfig(store, ("dense",), ReturnParams(0.9, 3)))
+    again = run(ReturnsConfig(store, rewards=("dense",), params=ReturnParams(0.9, 3)))
     assert [t.up_to_date for t in again.tasks] == [True]
     assert Store.open(store).manifest == before  # nothing committed
-    run(ReturnsConfig(store, ("dense",), ReturnParams(0.5, 2)))
+    run(ReturnsConfig(store, rewards=("dense",), params=ReturnParams(0.5, 2)))
     sel, _, (_, r, b, d) = _expected(store, "dense", 0.5, 2)
     got = sel.steps([S.nstep_column("dense"), S.bootstrap_column("dense"), S.discount_column("dense")])
     np.testing.assert_array_equal(got[S.nstep_column("dense")], r)
@@ -146,7 +146,7 @@ def test_unchanged_parameters_are_not_recomputed_and_new_ones_replace(store):
 
 
 def test_relabelling_makes_them_stale(store):
-    run(ReturnsConfig(store, ("semi-sparse",)))
+    run(ReturnsConfig(store, rewards=("semi-sparse",)))
     assert S.nstep_column("semi-sparse") in open_store(store).columns()
     add_rewards(store, DENSE, {0: 4}, horizon=100)  # semi-sparse relabelled with another horizon
     ds = open_store(store)
@@ -154,12 +154,12 @@ def test_relabelling_makes_them_stale(store):
     with pytest.raises(StoreError, match="are stale \\(the reward was relabelled since they were computed\\); "
                                          "run `dtdata returns"):
         ds.select().transitions("semi-sparse")
-    assert [t.up_to_date for t in run(ReturnsConfig(store, ("semi-sparse",))).tasks] == [False]
+    assert [t.up_to_date for t in run(ReturnsConfig(store, rewards=("semi-sparse",))).tasks] == [False]
     ds.select().transitions("semi-sparse")  # current again
 
 
 def test_transitions_view(store):
-    run(ReturnsConfig(store, ("semi-sparse",), ReturnParams(0.9, 3)))
+    run(ReturnsConfig(store, rewards=("semi-sparse",), params=ReturnParams(0.9, 3)))
     sel, episodes, (_, r, b, d) = _expected(store, "semi-sparse", 0.9, 3)
     arrays = sel.transitions("semi-sparse", obs_keys=("object", "robot0_eef_pos"))
     steps = sel.steps(["obs.object", "obs.robot0_eef_pos", "action"])

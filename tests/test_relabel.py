@@ -122,8 +122,8 @@ def test_new_parameters_replace_and_parallel_equals_serial(relabelled, tmp_path)
     shutil.copytree(path, a)
     shutil.copytree(path, b)
     params = RewardParams(horizon=100, base="sparse")
-    run(RelabelConfig(a, ("semi-sparse",), params, workers=1))
-    run(RelabelConfig(b, ("semi-sparse",), params, workers=2))
+    run(RelabelConfig(a, rewards=("semi-sparse",), params=params, workers=1))
+    run(RelabelConfig(b, rewards=("semi-sparse",), params=params, workers=2))
     ta, tb = _steps(a, ["reward.semi_sparse", "success"]), _steps(b, ["reward.semi_sparse", "success"])
     assert ta.equals(tb)
     assert Store.open(a).task("lift")["rewards"]["semi-sparse"] == {"horizon": 100, "base": "sparse"}
@@ -239,7 +239,7 @@ def test_interrupted_relabel_resumes_from_finished_shards(relabelled, tmp_path, 
     shutil.copytree(path, clean)
     shutil.copytree(path, broken)
     params = RewardParams(horizon=300)
-    run(RelabelConfig(clean, ("semi-sparse",), params, shard_episodes=2))
+    run(RelabelConfig(clean, rewards=("semi-sparse",), params=params, shard_episodes=2))
 
     real = replay.replay_in_worker
     calls: list[int] = []
@@ -254,13 +254,13 @@ def test_interrupted_relabel_resumes_from_finished_shards(relabelled, tmp_path, 
     monkeypatch.setattr(replay, "replay_in_worker", dies_on_episode_7)
     before = snapshot(broken)
     with pytest.raises(RuntimeError, match="worker lost"):
-        run(RelabelConfig(broken, ("semi-sparse",), params, shard_episodes=2))
+        run(RelabelConfig(broken, rewards=("semi-sparse",), params=params, shard_episodes=2))
     assert {k: v for k, v in snapshot(broken).items() if not k.startswith(".shards-")} == before
     assert len(list(broken.glob(".shards-relabel-*/*.parquet"))) == 3  # episodes 0-5 finished, in 3 shards
 
     calls.clear()
     monkeypatch.setattr(replay, "replay_in_worker", lambda *a: (calls.append(a[-1][1].episode), real(*a))[1])
-    result = run(RelabelConfig(broken, ("semi-sparse",), params, shard_episodes=2))
+    result = run(RelabelConfig(broken, rewards=("semi-sparse",), params=params, shard_episodes=2))
     assert result.tasks[0].resumed_shards == 3
     assert min(calls) == 6  # nothing finished before the failure is replayed again
     assert _steps(broken, ["reward.semi_sparse", "success"]).equals(_steps(clean, ["reward.semi_sparse", "success"]))

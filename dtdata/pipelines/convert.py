@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 
 from dtdata import schemas as S
@@ -31,6 +31,7 @@ __all__ = ["ConvertConfig", "ConvertResult", "FileSummary", "detect_source", "ru
 class ConvertConfig:
     files: tuple[Path, ...]
     out: Path
+    _: KW_ONLY  # the options are keyword-only
     source: str = "auto"
     batch_rows: int = S.ROW_GROUP_ROWS  # a row group holds whole episodes, about this many rows at most
     row_group_bytes: int = S.ROW_GROUP_BYTES  # ... and at most this many bytes, unless one episode is larger

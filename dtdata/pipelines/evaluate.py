@@ -24,7 +24,7 @@ import math
 import shutil
 import time
 import uuid
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import KW_ONLY, asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +52,7 @@ EVAL_SOURCE = S.EVAL_SOURCE
 @dataclass(frozen=True)
 class EvaluateConfig:
     run_dir: Path
+    _: KW_ONLY  # the options are keyword-only
     episodes: int = 50
     target_return: str | float = "p95"  # a statistic of the training returns (p10, p25, p50, p90, p95, max, mean) or a number
     workers: int = 1

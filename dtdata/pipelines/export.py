@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import KW_ONLY, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ FORMATS = ("robomimic", "lerobot", "minari")
 @dataclass(frozen=True)
 class ExportConfig:
     store: Path
+    _: KW_ONLY  # the options are keyword-only
     out: Path | None = None
     source: str | None = None
     file: str | None = None

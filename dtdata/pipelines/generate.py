@@ -28,7 +28,7 @@ import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import KW_ONLY, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +57,7 @@ class GenerateConfig:
     """What to generate. `mh` must be a multiple of six: the operators record equal numbers of demos."""
 
     out_dir: Path
+    _: KW_ONLY  # the options are keyword-only
     task: str = "lift"
     ph: int = 20
     mh: int = 30

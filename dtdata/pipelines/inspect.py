@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import KW_ONLY, asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,7 @@ ELAPSED = "elapsed_s"
 @dataclass(frozen=True)
 class InspectConfig:
     path: Path  # a store, or a run folder
+    _: KW_ONLY  # the options are keyword-only
     episodes: tuple[int, ...] = ()
     where: str | None = None
     max_episodes: int = 20

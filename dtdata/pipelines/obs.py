@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,7 @@ LOW_DIM = "low-dim"
 @dataclass(frozen=True)
 class ObsConfig:
     store: Path
+    _: KW_ONLY  # the options are keyword-only
     keys: tuple[str, ...] | None = None  # None: every low-dim key robomimic records; (): none
     cameras: tuple[str, ...] = ()
     size: int = 84

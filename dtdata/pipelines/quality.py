@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import KW_ONLY, asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class QualityConfig:
     store: Path
+    _: KW_ONLY  # the options are keyword-only
     rewards: tuple[str, ...] = ()  # empty or ("all",): every relabelled reward; "recorded": the recorded column
     task: str | None = None  # None: every task
     scores: tuple[str, ...] = ()  # quality scores (dtdata.quality.scores) to compute; ("all",) every one, ("auto",) the cheap

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -41,6 +41,7 @@ DIVERGED_TOL = 1e-3  # an episode whose recomputed obs differ from the recorded 
 @dataclass(frozen=True)
 class RelabelConfig:
     store: Path
+    _: KW_ONLY  # the options are keyword-only
     rewards: tuple[str, ...] = tuple(R.REWARDS)
     params: R.RewardParams = field(default_factory=R.RewardParams)
     workers: int = 1

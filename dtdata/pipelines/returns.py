@@ -13,7 +13,7 @@ no other column.
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import KW_ONLY, asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class ReturnsConfig:
     store: Path
+    _: KW_ONLY  # the options are keyword-only
     rewards: tuple[str, ...] = ()  # empty or ("all",): every relabelled reward
     params: RT.ReturnParams = field(default_factory=RT.ReturnParams)
     task: str | None = None  # None: every task

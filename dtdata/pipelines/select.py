@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import KW_ONLY, asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 @dataclass(frozen=True)
 class SelectConfig:
     store: Path
+    _: KW_ONLY  # the options are keyword-only
     top: float | None = None  # share of the candidate episodes (or steps), in (0, 1]; None: every candidate
     by: str = "trajectories"  # a key of quality.TOP_BY
     reward: str = S.DEFAULT_REWARD  # the return ranked by ("recorded" = the recorded reward column)

@@ -8,7 +8,7 @@ as one ConfigError naming the CLI option.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import KW_ONLY, asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ DEFAULT_STEPS = 3000  # gradient steps when neither --steps nor --epochs is give
 class TrainPipelineConfig:
     inputs: tuple[Path, ...]  # one store folder, or robomimic HDF5 files
     out: Path  # the run folder
+    _: KW_ONLY  # the options are keyword-only
     model: str = "dt"  # a key of dtdata.learn.baselines.MODELS
     context: int | None = None  # None: the model's default (DT 20, BC 1)
     head: str = "gmm"
