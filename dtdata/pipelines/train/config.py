@@ -1,6 +1,8 @@
 """The configuration of `dtdata train` (its own module, so the stages and the pipeline both import it).
 
-Every default of `dtdata train` is declared here once; the CLI reads them. Options the learn side checks
+Every default of `dtdata train` is declared here; the CLI restates the ones `--help` shows (it does not import
+this module, which loads numpy and pyarrow) and tests/test_cli_defaults.py holds the two equal. Options the
+learn side checks
 (model sizes, learning rate, device) are validated by building its configs, and its ValueErrors come back
 as one ConfigError naming the CLI option.
 """
