@@ -2,9 +2,9 @@
 
 Every default of `dtdata train` is declared here; the CLI restates the ones `--help` shows (it does not import
 this module, which loads numpy and pyarrow) and tests/test_cli_defaults.py holds the two equal. Options the
-learn side checks
-(model sizes, learning rate, device) are validated by building its configs, and its ValueErrors come back
-as one ConfigError naming the CLI option.
+learn side checks (model sizes,
+learning rate, device) are validated by building its configs, and its ValueErrors come back as one ConfigError
+naming the CLI option.
 """
 
 from __future__ import annotations
