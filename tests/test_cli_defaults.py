@@ -1,7 +1,9 @@
 """The CLI's defaults are the configs': every option of a command whose value goes into its pipeline's config has
 either the config field's default, or None (the CLI then leaves the field to the config). The CLI restates the
 values so that `--help` shows them without importing numpy, pyarrow or torch; this holds the two equal, so a
-default changed in a config and not in the CLI (or the other way round) fails here."""
+default changed in a config and not in the CLI (or the other way round) fails here. Likewise an option's help
+that lists choices names every entry of the registry they come from (a new reward, head or score the help
+does not name fails)."""
 
 from __future__ import annotations
 
@@ -91,3 +93,35 @@ def test_cli_default_is_the_configs(command, option, default):
         assert made(default) == expected()
     elif option in fields and default is not None:
         assert default == _field_default(command, option), f"dtdata {command} --{option.replace('_', '-')}"
+
+
+def _registry(module: str, name: str) -> list[str]:
+    return list(getattr(importlib.import_module(module), name))
+
+
+#: (command, option) -> the registry whose every entry its help names (the help is written out in the CLI,
+#: which does not import the registries' modules)
+HELP_LISTS = {
+    ("train", "model"): ("dtdata.learn.baselines", "MODELS"),
+    ("train", "head"): ("dtdata.learn.heads", "HEADS"),
+    ("train", "tokens"): ("dtdata.learn.model", "TOKEN_LAYOUTS"),
+    ("train", "size"): ("dtdata.learn.model", "SIZES"),
+    ("train", "reward"): ("dtdata.rewards", "REWARDS"),
+    ("train", "by"): ("dtdata.quality.episodes", "TOP_BY"),
+    ("relabel", "reward"): ("dtdata.rewards", "REWARDS"),
+    ("relabel", "base"): ("dtdata.rewards", "BASES"),
+    ("select", "reward"): ("dtdata.rewards", "REWARDS"),
+    ("select", "by"): ("dtdata.quality.episodes", "TOP_BY"),
+    ("quality", "reward"): ("dtdata.rewards", "REWARDS"),
+    ("quality", "score"): ("dtdata.quality.scores", "SCORES"),
+    ("obs", "mode"): ("dtdata.pipelines.obs", "MODES"),
+    ("relabel", "engine"): ("dtdata.engines", "ENGINES"),
+    ("evaluate", "engine"): ("dtdata.engines", "ENGINES"),
+}
+
+
+@pytest.mark.parametrize(("command", "option"), list(HELP_LISTS), ids=[f"{c}-{o}" for c, o in HELP_LISTS])
+def test_help_names_every_registered_choice(command, option):
+    param = next(p for p in typer.main.get_command(app).commands[command].params if p.name == option)
+    missing = [name for name in _registry(*HELP_LISTS[command, option]) if name not in param.help]
+    assert missing == [], f"dtdata {command} --{option} help does not name {missing}"
