@@ -26,6 +26,7 @@ from filelock import FileLock, Timeout
 
 from dtdata import schemas as S
 from dtdata.errors import StoreError
+from dtdata.io import manifest as M
 from dtdata.io.atomic import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,6 @@ RETIRED = ".retired"
 BASES = "BASES"
 SNAPSHOT_GRACE_S = 600.0  # a superseded snapshot outlives its last commit by this long (readers still on it)
 LOCK_TIMEOUT_S = 600.0  # how long a commit waits for another command's commit
-HISTORY = 10  # commits remembered per task, to name who changed what
 
 
 # --- locks -----------------------------------------------------------------------------------------------
@@ -95,7 +95,7 @@ def reserve_episode_ids(root: Path, manifest_next: int, n: int) -> int:
         path = root / IDS_FILE
         have = int(path.read_text()) if path.exists() else 0
         current = read_manifest(root)
-        first = max(have, manifest_next, int((current or {}).get("next_episode", 0)))
+        first = max(have, manifest_next, M.next_episode(current))
         write_json_atomic(path, first + n)
         return first
     finally:
@@ -130,7 +130,7 @@ def read_manifest(root: Path) -> dict[str, Any] | None:
 
 def task_dir(root: Path, manifest: dict[str, Any], task: str) -> Path:
     """Where a task's committed folder is for readers of `manifest` (stores made before snapshots: `<task>`)."""
-    name = manifest.get("tasks", {}).get(task, {}).get("dir")
+    name = M.snapshot_name(manifest, task)
     return root / SNAPSHOTS / name if name else root / task
 
 
@@ -168,8 +168,7 @@ def _point(root: Path, task: str, name: str) -> None:
 def pin_bases(staging: Path, manifest: dict[str, Any]) -> None:
     """Record the snapshots a transaction starts from: they are kept while it runs (it re-bases from them)."""
     staging.mkdir(parents=True)
-    dirs = [tm["dir"] for tm in manifest.get("tasks", {}).values() if tm.get("dir")]
-    (staging / BASES).write_text(json.dumps(dirs) + "\n")
+    (staging / BASES).write_text(json.dumps(sorted(M.snapshot_names(manifest))) + "\n")
 
 
 def collect(root: Path, manifest: dict[str, Any], grace_s: float = SNAPSHOT_GRACE_S) -> None:
@@ -178,7 +177,7 @@ def collect(root: Path, manifest: dict[str, Any], grace_s: float = SNAPSHOT_GRAC
     snaps = root / SNAPSHOTS
     if not snaps.is_dir():
         return
-    live = {tm.get("dir") for tm in manifest.get("tasks", {}).values()}
+    live = M.snapshot_names(manifest)
     for staging in root.glob(f"{STAGING_PREFIX}*"):
         try:
             live.update(json.loads((staging / BASES).read_text()))
@@ -241,18 +240,3 @@ def cleanup_new_store(root: Path) -> None:
             root.rmdir()
         except OSError:
             pass
-
-
-def record_commit(tm: dict[str, Any], version: int, command: str, name: str) -> None:
-    tm["version"] = version
-    tm["dir"] = name
-    history = [h for h in tm.get("history", []) if h.get("version", 0) < version]
-    history.append({"version": version, "command": command, "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
-    tm["history"] = history[-HISTORY:]
-
-
-def changed_by(current: dict[str, Any], task: str, since: int) -> str:
-    """The commands that committed to a task after version `since`, in words."""
-    history = current.get("tasks", {}).get(task, {}).get("history", [])
-    names = [h["command"] for h in history if h.get("version", 0) > since]
-    return ", ".join(dict.fromkeys(names)) or "another command"

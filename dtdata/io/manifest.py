@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -45,6 +45,68 @@ def new_manifest() -> dict[str, Any]:
 def converted_at(manifest: Mapping[str, Any]) -> str | None:
     """When a file was last converted into the store (None: never)."""
     return manifest.get("provenance", {}).get("converted_at")
+
+
+# --- a task's commit record: its snapshot folder, version and history (written by io/commit.py's commits) ----
+
+HISTORY = 10  # commits remembered per task, to name who changed what
+
+
+def snapshot_name(manifest: Mapping[str, Any], task: str) -> str | None:
+    """The folder of `task`'s current snapshot (None: a store made before snapshots, or no such task)."""
+    return manifest.get("tasks", {}).get(task, {}).get("dir")
+
+
+def snapshot_names(manifest: Mapping[str, Any]) -> set[str]:
+    return {tm["dir"] for tm in manifest.get("tasks", {}).values() if tm.get("dir")}
+
+
+def task_version(manifest: Mapping[str, Any], task: str) -> int:
+    """How many commits `task` has had (0: none, or no such task)."""
+    return int(manifest.get("tasks", {}).get(task, {}).get("version", 0))
+
+
+def next_episode(manifest: Mapping[str, Any] | None) -> int:
+    """The first episode id the manifest has not given out."""
+    return int((manifest or {}).get("next_episode", 0))
+
+
+def record_commit(manifest: dict[str, Any], task: str, version: int, command: str, name: str) -> None:
+    """Record a commit of `task`: its version, its new snapshot folder and the command, in its history."""
+    tm = manifest["tasks"][task]
+    tm["version"] = version
+    tm["dir"] = name
+    history = [h for h in tm.get("history", []) if h.get("version", 0) < version]
+    history.append({"version": version, "command": command, "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    tm["history"] = history[-HISTORY:]
+
+
+def changed_by(manifest: Mapping[str, Any], task: str, since: int) -> str:
+    """The commands that committed to a task after version `since`, in words."""
+    history = manifest.get("tasks", {}).get(task, {}).get("history", [])
+    names = [h["command"] for h in history if h.get("version", 0) > since]
+    return ", ".join(dict.fromkeys(names)) or "another command"
+
+
+def name_pending_parts(manifest: dict[str, Any], task: str, pending: str,
+                       rename: Callable[[str, str], None]) -> None:
+    """Give each of `task`'s new steps parts (named with `pending`) the first free part number among the parts
+    the manifest holds, and its frames part the matching name; `rename(old, new)` moves each file."""
+    files = manifest["tasks"][task]["files"]
+    for entry in files:
+        if pending not in entry["part"].rsplit("/", 1)[-1]:
+            continue
+        used = {f["part"] for f in files}
+        i = 0
+        while S.steps_part_path(task, entry["source"], i) in used:
+            i += 1
+        final = S.steps_part_path(task, entry["source"], i)
+        rename(entry["part"], final)
+        entry["part"] = final
+        if entry.get("frames"):  # a frames part is named after its steps part
+            frames = S.frames_part_path(final)
+            rename(entry["frames"]["part"], frames)
+            entry["frames"]["part"] = frames
 
 
 def new_task_manifest(env_name: str) -> dict[str, Any]:

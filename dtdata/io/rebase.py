@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from dtdata import schemas as S
 from dtdata.errors import StoreError
 from dtdata.io import commit as C
+from dtdata.io import manifest as M
 from dtdata.io.atomic import link_or_copy, write_table_atomic
 
 if TYPE_CHECKING:  # polars is imported where a merge needs it: every writing command imports this module
@@ -67,44 +68,24 @@ def rebase_transaction(txn: Any, theirs: dict[str, Any]) -> dict[str, Any]:
     except Conflict as exc:
         raise _conflict(txn, theirs, exc.what, exc.task) from None
     for task in sorted(txn.touched):
-        was = txn.base.get("tasks", {}).get(task, {})
-        now = theirs.get("tasks", {}).get(task, {})
-        if task in theirs.get("tasks", {}) and (now.get("version", 0), now.get("dir")) != (
-                was.get("version", 0), was.get("dir")):
+        was = (M.task_version(txn.base, task), M.snapshot_name(txn.base, task))
+        now = (M.task_version(theirs, task), M.snapshot_name(theirs, task))
+        if task in theirs.get("tasks", {}) and now != was:
             try:
                 rebase_task(txn.staging / task, C.task_dir(txn.store.path, theirs, task), txn.base_of(task),
                             txn.read.get(task, Reads()))
             except Conflict as exc:
                 raise _conflict(txn, theirs, f"{task}/{exc.what}", task) from None
-        _name_pending_parts(txn.staging, task, final["tasks"][task])
-        version = max(was.get("version", 0), now.get("version", 0)) + 1
-        C.record_commit(final["tasks"][task], version, txn.command, f"{task}-{txn.id}")
+        M.name_pending_parts(final, task, PENDING_PART,
+                             lambda old, new: os.rename(txn.staging / old, txn.staging / new))
+        M.record_commit(final, task, max(was[0], now[0]) + 1, txn.command, f"{task}-{txn.id}")
     return final
 
 
 def _conflict(txn: Any, theirs: dict[str, Any], what: str, task: str | None) -> StoreError:
-    since = txn.base.get("tasks", {}).get(task, {}).get("version", 0) if task else 0
-    who = C.changed_by(theirs, task, since) if task else "another command"
+    who = M.changed_by(theirs, task, M.task_version(txn.base, task)) if task else "another command"
     return StoreError(f"{what} was changed by {who} while this command ran; nothing was written "
                       "(run the command again)", file=txn.store.path)
-
-
-def _name_pending_parts(staging: Path, task: str, tm: dict[str, Any]) -> None:
-    """New steps parts take the first free part numbers among the parts committed now."""
-    for entry in tm["files"]:
-        if PENDING_PART not in Path(entry["part"]).name:
-            continue
-        used = {f["part"] for f in tm["files"]}
-        i = 0
-        while S.steps_part_path(task, entry["source"], i) in used:
-            i += 1
-        final = S.steps_part_path(task, entry["source"], i)
-        os.rename(staging / entry["part"], staging / final)
-        entry["part"] = final
-        if entry.get("frames"):  # a frames part is named after its steps part
-            frames = S.frames_part_path(final)
-            os.rename(staging / entry["frames"]["part"], staging / frames)
-            entry["frames"]["part"] = frames
 
 
 # --- the manifest ----------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from dtdata.io import commit as C
 from dtdata.io import rebase as RB
 from dtdata.io.atomic import link_or_copy, partial_path, write_json_atomic, write_table_atomic
 from dtdata.io.layout import STEPS_WRITE_OPTIONS, iter_file_steps
-from dtdata.io.manifest import FileEntry, ManifestEdits, TaskMeta, converted_at, new_manifest
+from dtdata.io.manifest import FileEntry, ManifestEdits, TaskMeta, converted_at, new_manifest, snapshot_name
 
 log = logging.getLogger(__name__)
 
@@ -403,7 +403,7 @@ class Transaction(ManifestEdits):
             final = RB.rebase_transaction(self, theirs)
             self.staging.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.staging / S.MANIFEST, final)
-            marker = {"tasks": {t: final["tasks"][t]["dir"] for t in sorted(self.touched)}}
+            marker = {"tasks": {t: snapshot_name(final, t) for t in sorted(self.touched)}}
             (self.staging / C.COMMITTED).write_text(json.dumps(marker) + "\n")
             C.roll_forward(root, self.staging)
             shutil.rmtree(self.staging, ignore_errors=True)
