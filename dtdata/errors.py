@@ -43,6 +43,15 @@ class ConfigError(DtdataError):
     """A configuration value is out of range or inconsistent."""
 
 
+class OptionError(ConfigError, ValueError):
+    """An option of the library's own configs (`learn/`: model, heads, trainer) is out of range. `field` names
+    it as the config does (`batch_size`); the message says why and reads on its own. A ValueError too, for
+    callers of `learn/` that catch those."""
+
+    def __str__(self) -> str:
+        return self.message
+
+
 class EngineError(DtdataError):
     """Distributed or parallel work failed for a reason of its own (a lost worker, an unreachable cluster)."""
 

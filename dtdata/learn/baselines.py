@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from dtdata.errors import OptionError
 from dtdata.learn.model import SIZES, ModelConfig
 
 DEFAULT_DT_CONTEXT = 20
@@ -33,9 +34,9 @@ class ModelOptions:
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
-            raise ValueError(f"size must be one of {', '.join(SIZES)}, got {self.size!r}")
+            raise OptionError(f"size must be one of {', '.join(SIZES)}, got {self.size!r}", field="size")
         if self.context is not None and self.context < 1:
-            raise ValueError(f"context must be >= 1, got {self.context}")
+            raise OptionError(f"context must be >= 1, got {self.context}", field="context")
 
 
 def _common(state_dim: int, act_dim: int, options: ModelOptions) -> dict:

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dtdata.errors import OptionError
 from dtdata.learn.heads import HEADS
 
 TOKEN_LAYOUTS = ("stacked", "interleaved")
@@ -77,17 +78,17 @@ class ModelConfig:
         ):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+                raise OptionError(f"{name} must be a positive integer, got {value!r}", field=name)
         if isinstance(self.prompt, bool) or not isinstance(self.prompt, int) or self.prompt < 0:
-            raise ValueError(f"prompt must be an integer >= 0, got {self.prompt!r}")
+            raise OptionError(f"prompt must be an integer >= 0, got {self.prompt!r}", field="prompt")
         if self.d_model % self.n_head:
             raise ValueError(f"n_head must divide d_model, got d_model={self.d_model}, n_head={self.n_head}")
         if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+            raise OptionError(f"dropout must be in [0, 1), got {self.dropout}", field="dropout")
         if self.tokens not in TOKEN_LAYOUTS:
-            raise ValueError(f"tokens must be one of {', '.join(TOKEN_LAYOUTS)}, got {self.tokens!r}")
+            raise OptionError(f"tokens must be one of {', '.join(TOKEN_LAYOUTS)}, got {self.tokens!r}", field="tokens")
         if self.head not in HEADS:
-            raise ValueError(f"head must be one of {', '.join(HEADS)}, got {self.head!r}")
+            raise OptionError(f"head must be one of {', '.join(HEADS)}, got {self.head!r}", field="head")
 
     @property
     def tokens_per_step(self) -> int:

@@ -28,6 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from dtdata.errors import OptionError
 from dtdata.io.atomic import atomic_path
 from dtdata.io.runs import CHECKPOINT, METRICS
 from dtdata.learn import distributed
@@ -59,11 +60,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+                raise OptionError(f"{name} must be a positive integer, got {getattr(self, name)!r}", field=name)
         if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
+            raise OptionError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}", field="warmup_steps")
         if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+            raise OptionError(f"lr must be > 0, got {self.lr}", field="lr")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if not (math.isfinite(self.grad_clip) and self.grad_clip > 0):
@@ -72,9 +73,9 @@ class TrainConfig:
             try:
                 torch.device(self.device)
             except RuntimeError as e:
-                raise ValueError(
-                    f"device must be 'auto' or a torch device such as 'cpu' or 'cuda:0', got {self.device!r}"
-                ) from e
+                raise OptionError(
+                    f"device must be 'auto' or a torch device such as 'cpu' or 'cuda:0', got {self.device!r}",
+                    field="device") from e
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from typing import Any
 from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.engines import EngineOptions
-from dtdata.errors import ConfigError
+from dtdata.errors import ConfigError, OptionError
 from dtdata.quality import episodes as Q
 from dtdata.quality.store import check_rank_by
 
@@ -171,13 +171,13 @@ class TrainPipelineConfig:
         return d
 
 
-#: learn-side option names (their ValueErrors start with one) -> the CLI option
-_OPTIONS = {"context": "context", "head": "head", "tokens": "tokens", "size": "size", "dropout": "dropout",
-            "steps": "steps", "batch_size": "batch-size", "lr": "lr", "warmup_steps": "warmup-steps",
-            "device": "device", "prompt": "prompt"}
+#: the learn-side configs' fields `dtdata train` sets from an option of its own (an OptionError's `field`)
+OPTION_FIELDS = ("context", "head", "tokens", "size", "dropout", "steps", "batch_size", "lr", "warmup_steps",
+                 "device", "prompt")
 
 
 def usage_error(exc: ValueError) -> ConfigError:
-    message = str(exc)
-    option = _OPTIONS.get(message.split(" ", 1)[0])
-    return ConfigError(f"--{option}: {message}" if option else message)
+    """A learn-side config's refusal as one usage error, naming the `dtdata train` option when it is one."""
+    if isinstance(exc, OptionError) and exc.field in OPTION_FIELDS:
+        return ConfigError(exc.message, field="--" + exc.field.replace("_", "-"))
+    return ConfigError(str(exc))
