@@ -119,10 +119,11 @@ def test_the_import_graph_has_no_cycle():
     assert cycles == []
 
 
-#: third-party modules heavy enough to import only where used (each costs tens of milliseconds to seconds): the
-#: only ones a function may import; "rich.progress" because the CLI's own import must stay at typer and rich's core
+#: modules heavy enough to import only where used (each costs tens of milliseconds to seconds): the only ones a
+#: function may import; "rich.progress" and the standard library's process pools (15 ms) because the CLI's own
+#: import must stay at typer and rich's core
 HEAVY = {"h5py", "matplotlib", "mujoco", "numpy", "PIL", "polars", "pyarrow", "ray", "rerun", "rich.progress",
-         "robosuite", "scipy", "torch"}
+         "robosuite", "scipy", "torch", "multiprocessing", "concurrent.futures"}
 
 
 def _heavy_name(name: str) -> str | None:
@@ -189,7 +190,8 @@ def test_the_heavy_scan_sees_the_heavy_modules():
     assert "torch" in _loads_at_import("dtdata.learn.model")
     assert "pyarrow" in _loads_at_import("dtdata.io.store")
     assert _loads_at_import("dtdata.cli") == frozenset()  # `dtdata --help` starts without any of them
-    assert _loads_at_import("dtdata.engines") == frozenset()
+    assert _loads_at_import("dtdata.engines") == frozenset()  # the CLI reads ENGINE_HELP from it
+    assert "multiprocessing" in _loads_at_import("dtdata.engines.local")
 
 
 def test_imports_inside_functions_only_defer_heavy_modules():

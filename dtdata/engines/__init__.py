@@ -5,7 +5,8 @@ must be a module-level function (it is pickled to the workers). Every engine giv
 same failures: an exception raised by `fn` arrives as itself (type, message, file, episode, field), and a
 worker process lost mid-run (killed, out of memory, its node gone) raises `dtdata.errors.EngineError`.
 
-Only the standard library is imported here (ray itself is imported when its engine runs).
+Only the standard library's light modules are imported here: the process pool and ray are imported when an
+engine runs, so the CLI reads `ENGINE_HELP` without them.
 """
 
 from __future__ import annotations
@@ -14,8 +15,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from dtdata.engines import local as local_pool
-from dtdata.engines import ray as ray_pool
+from dtdata.engines import ray as ray_pool  # ray itself is imported when the engine runs
 from dtdata.errors import ConfigError
 
 #: engine name -> what it is, as `--engine`'s help lists them
@@ -32,6 +32,8 @@ class LocalEngine:
     inherit: bool = False
 
     def map(self, fn: Callable[..., Any], items: Iterable[Any], args: tuple[Any, ...] = ()) -> Iterator[Any]:
+        from dtdata.engines import local as local_pool
+
         start = "fork" if self.inherit else "spawn"
         return local_pool.map_ordered(fn, items, workers=self.workers, args=args, start_method=start)
 
