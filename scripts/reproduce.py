@@ -110,6 +110,7 @@ class Runner:
         self.log = out / "commands.log"
         self.timings: list[tuple[str, float]] = []
         self.cpu = 0.0
+        self.commit = _commit()  # stamped beside each run it trains
 
     def __call__(self, *args: str, what: str) -> tuple[float, float]:
         cmd = [*self.dtdata, *args]
@@ -170,7 +171,7 @@ def _done(run: Runner, folder: Path, command: list[str], product: str) -> dict[s
 def _stamp(run: Runner, folder: Path, command: list[str], seconds: float, cpu: float, keep: bool) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "reproduce.json").write_text(json.dumps({"command": run.portable(command), "seconds": seconds,
-                                                       "cpu_seconds": cpu}))
+                                                       "cpu_seconds": cpu, "commit": run.commit}))
     record = run.record_of(folder) if keep else None
     if record is not None:  # staged beside and renamed into place, as the runs themselves are
         staging = record.with_name(record.name + ".staging")
@@ -359,7 +360,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     dtdata = args.dtdata.split() or [sys.executable, "-m", "dtdata.cli"]
     run = Runner(dtdata, args.out, args.records, dry=args.report)
-    commit, t0 = _commit(), time.perf_counter()
+    commit, t0 = run.commit, time.perf_counter()
     results = [reproduce_task(run, t, args, sizes[t]) for t in tasks]
     meta = {"commit": commit, "sitting_seconds": time.perf_counter() - t0,
             "seconds": sum(s for _, s in run.timings), "cpu_seconds": run.cpu, "budget": budget_args(args), "episodes": args.episodes, "horizon": args.horizon,

@@ -121,8 +121,10 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
     seeds = ", ".join(map(str, meta["seeds"]))
     first, last = meta["eval_seed"], meta["eval_seed"] + meta["episodes"] - 1
     lines = ["# Results: the seed's table on generated Lift-All and Can-All", "",
-             "Written by `make reproduce` (scripts/reproduce.py); every figure below comes from that one run.", "",
-             f"- commit {meta['commit']}; {meta['seconds'] / 60:.1f} min of command time on {meta['cores']} cores "
+             "Written by `make reproduce` (scripts/reproduce.py); every figure below comes from the runs it made, each "
+             "one's records kept under results/ (or --records).", "",
+             f"- report written at commit {meta['commit']} (each run's commit is in its reproduce.json where it "
+             f"records one); {meta['seconds'] / 60:.1f} min of command time on {meta['cores']} cores "
              f"(summed over sittings when resumed; {meta.get('cpu_seconds', 0) / 3600:.1f} CPU-hours)"
              + (" (**--tiny: a check that it runs, not results**)" if meta.get("tiny") else "")
              + (" (**QUICK: one seed, a quarter of the budget: a first look, not the table**)" if meta.get("quick") else ""),
@@ -138,6 +140,11 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
              "it finds the other direction.",
              "- the seed's figures: its slides (Lift-All; Can-All with its Small transformer where it has one, the "
              "size trained here; its Large DT-3 reached 81% / 362 on Can); its DT took the previous action.", ""]
+    missing = [t.capitalize() for t in ("lift", "can") if t not in {task["task"] for task in tasks}]
+    if missing and not (meta.get("tiny") or meta.get("quick")):
+        lines += [f"**Not run yet: {' and '.join(f'{t}-All' for t in missing)}** (`python scripts/reproduce.py "
+                  f"--tasks {','.join(t.lower() for t in missing)}` adds {'it' if len(missing) == 1 else 'them'}; "
+                  "the runs already here are kept).", ""]
     for task in tasks:
         sizes = ", ".join(f"{s.upper()} {n}" for s, n in task["sizes"].items())
         name = task["task"].capitalize()
