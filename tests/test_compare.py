@@ -81,3 +81,19 @@ def test_the_same_seed_twice_is_an_error(tmp_path):
     b = make_run(tmp_path, "b", seed=0, successes=ten(8), out="same")
     with pytest.raises(InputError, match="same configuration with the same seed"):
         C.run(C.CompareConfig((a, b)))
+
+
+def test_groups_of_runs_kept_as_seed_folders_are_named_by_their_folder(tmp_path):
+    """Runs laid out `<learner>/seed<S>` (as `make reproduce` keeps them) share their names across learners:
+    the groups take their folder's name instead, so the verdict says which learner is which."""
+    from dtdata.pipelines.compare import GroupRow, _distinct_names
+
+    summary = object()
+    groups = [GroupRow("seed0", (str(tmp_path / "bc" / "seed0"),), summary),
+              GroupRow("seed0", (str(tmp_path / "bc-mix" / "seed0"),), summary)]
+    assert [g.name for g in _distinct_names(groups)] == ["bc", "bc-mix"]
+    same_folder = [GroupRow("seed0", (str(tmp_path / "a" / "x" / "seed0"),), summary),
+                   GroupRow("seed0", (str(tmp_path / "b" / "x" / "seed0"),), summary)]
+    assert [g.name for g in _distinct_names(same_folder)] == [g.runs[0] for g in same_folder]
+    distinct = [GroupRow("dt-s0", ("r1",), summary), GroupRow("bc-s0", ("r2",), summary)]
+    assert _distinct_names(distinct) == distinct

@@ -13,7 +13,7 @@ are other groups: only the same evaluation makes a comparison.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,11 +81,24 @@ class CompareResult:
 def run(config: CompareConfig) -> CompareResult:
     records = [(p, RunRecord.read(p), EvalRecord.read(p)) for p in config.runs]  # each file read once
     rows = [_row(p, info, ev) for p, info, ev in records]
-    groups = seed_groups(records)
+    groups = _distinct_names(seed_groups(records))
     verdict = None
     if len(groups) == 2:
         verdict = stats.compare_groups(groups[0].summary.success_rates, groups[1].summary.success_rates)
     return CompareResult(rows, groups, verdict)
+
+
+def _distinct_names(groups: list[GroupRow]) -> list[GroupRow]:
+    """Groups named by their first run, or, where two would share a name (runs kept as `<learner>/seed0`, ...),
+    by the folder their first run is in, else by its path."""
+    names = [g.name for g in groups]
+    if len(set(names)) == len(names):
+        return groups
+    for pick in (lambda g: Path(g.runs[0]).parent.name, lambda g: g.runs[0]):
+        names = [pick(g) for g in groups]
+        if len(set(names)) == len(names):
+            break
+    return [replace(g, name=n) for g, n in zip(groups, names, strict=True)]
 
 
 def seed_groups(records: list[tuple[Path, RunRecord, EvalRecord | None]]) -> list[GroupRow]:
