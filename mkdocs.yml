@@ -64,3 +64,4 @@ nav:
       - Experiments: experiments/README.md
       - "Experiment: n-step returns": experiments/nstep-lift.md
       - "Experiment: prompts": experiments/prompts-lift.md
+      - "Experiment: mixing": experiments/mixing-lift.md

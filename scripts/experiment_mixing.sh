@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Mixing at a demonstration ratio (R2D3's ρ) on generated Lift-All: naive BC trained on the demonstrations plus
+# the successful rollouts of a first policy, at 25% and 50% of every batch, 3 training seeds each, against naive
+# BC on the demonstrations alone (RESULTS.md's row, same budget and evaluation episodes).
+#
+# The first policy is RESULTS.md's DT-20 (GMM), seed 0, played on env seeds 300000-300049: episodes no
+# evaluation of the table uses, so the mixed-in rollouts never start where the policies are evaluated.
+#
+#   REPRODUCE_OUT=reproduce-out bash scripts/experiment_mixing.sh   # after `make reproduce` made Lift's runs
+set -euo pipefail
+OUT=${REPRODUCE_OUT:-reproduce-out}
+DT=${DT:-.venv/bin/dtdata}
+STORE=$OUT/lift/store
+WORK=$OUT/lift/mixing
+BUDGET=(--epochs 10 --min-steps 1500 --max-steps 4000 --eval-episodes 50 --eval-seed 100000 --workers 2)
+mkdir -p "$WORK"
+if [ ! -f "$WORK/first/rollouts/manifest.json" ]; then
+  rm -rf "$WORK/first"
+  mkdir -p "$WORK/first"
+  cp "$OUT/lift/runs/dt20/seed0/"{checkpoint.pt,run.json,metrics.parquet} "$WORK/first/"
+  "$DT" evaluate "$WORK/first" --episodes 50 --seed 300000 --workers 2
+fi
+for ratio in 0.25 0.5; do
+  demos=$(python3 -c "print(round(1 - $ratio, 2))")
+  for seed in 0 1 2; do
+    run=$WORK/bc-mix$ratio/seed$seed
+    [ -f "$run/eval.json" ] && continue
+    rm -rf "$run"
+    "$DT" train "$STORE" --model bc --mix "demos:$demos,$WORK/first#success:$ratio" --seed "$seed" \
+      "${BUDGET[@]}" --out "$run"
+  done
+done
+"$DT" compare "$OUT/lift/runs/bc/seed"{0,1,2} "$WORK/bc-mix0.25/seed"{0,1,2}
+"$DT" compare "$OUT/lift/runs/bc/seed"{0,1,2} "$WORK/bc-mix0.5/seed"{0,1,2}
