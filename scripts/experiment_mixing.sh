@@ -10,14 +10,15 @@
 set -euo pipefail
 OUT=${REPRODUCE_OUT:-reproduce-out}
 DT=${DT:-.venv/bin/dtdata}
-STORE=$OUT/lift/store
-WORK=$OUT/lift/mixing
+TASK=${TASK:-lift}  # can, once `python scripts/reproduce.py --tasks can` has made its store and runs
+STORE=$OUT/$TASK/store
+WORK=$OUT/$TASK/mixing
 BUDGET=(--epochs 10 --min-steps 1500 --max-steps 4000 --eval-episodes 50 --eval-seed 100000 --workers 2)
 mkdir -p "$WORK"
 if [ ! -f "$WORK/first/rollouts/manifest.json" ]; then
   rm -rf "$WORK/first"
   mkdir -p "$WORK/first"
-  cp "$OUT/lift/runs/dt20/seed0/"{checkpoint.pt,run.json,metrics.parquet} "$WORK/first/"
+  cp "$OUT/$TASK/runs/dt20/seed0/"{checkpoint.pt,run.json,metrics.parquet} "$WORK/first/"
   "$DT" evaluate "$WORK/first" --episodes 50 --seed 300000 --workers 2
 fi
 for ratio in 0.25 0.5; do
@@ -30,5 +31,5 @@ for ratio in 0.25 0.5; do
       "${BUDGET[@]}" --out "$run"
   done
 done
-"$DT" compare "$OUT/lift/runs/bc/seed"{0,1,2} "$WORK/bc-mix0.25/seed"{0,1,2}
-"$DT" compare "$OUT/lift/runs/bc/seed"{0,1,2} "$WORK/bc-mix0.5/seed"{0,1,2}
+"$DT" compare "$OUT/$TASK/runs/bc/seed"{0,1,2} "$WORK/bc-mix0.25/seed"{0,1,2}
+"$DT" compare "$OUT/$TASK/runs/bc/seed"{0,1,2} "$WORK/bc-mix0.5/seed"{0,1,2}
