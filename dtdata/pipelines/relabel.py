@@ -161,9 +161,10 @@ def _relabel_task(store: Store, txn: Transaction, task: str, config: RelabelConf
         fidelity_rows += [row for _, meta in tables for row in meta["fidelity"]]
         merged = pa.concat_tables([t for t, _ in tables])
         txn.set_step_columns(entry.part, {c: merged[c] for c in merged.column_names})
-    summary = _summarise(task, list(defs), fidelity_rows, eps, time.perf_counter() - t0, config, done.names,
+    found = {int(r["episode"]): Fidelity.of_row(r) for r in fidelity_rows}  # each row parsed once
+    summary = _summarise(task, list(defs), found, eps, time.perf_counter() - t0, config, done.names,
                          done.resumed)
-    txn.set_episode_columns(task, _fidelity_table(fidelity_rows))
+    txn.set_episode_columns(task, _fidelity_table(fidelity_rows, found))
     # quality was computed from the rewards being replaced: it goes with them (`dtdata quality` recomputes it)
     txn.invalidate_quality(task)
     txn.set_rewards(task, defs)
@@ -178,19 +179,18 @@ def _shard_result(results: list[EpisodeSignals], defs: dict, params: R.RewardPar
     return pa.table(cols), {"fidelity": [{"episode": r.episode, **r.fidelity.to_row()} for r in results]}
 
 
-def _fidelity_table(rows: list[dict[str, Any]]) -> pa.Table:
+def _fidelity_table(rows: list[dict[str, Any]], found: dict[int, Fidelity]) -> pa.Table:
     keys = sorted({k for r in rows for k in r if k != "episode"})
     cols: dict[str, Any] = {"episode": pa.array([r["episode"] for r in rows], pa.int64())}
     for k in keys:
         cols[S.FIDELITY_PREFIX + k] = pa.array([r.get(k) for r in rows])
-    errs = [Fidelity.of_row(r).worst_obs_err for r in rows]
+    errs = [found[int(r["episode"])].worst_obs_err for r in rows]
     cols[S.FIDELITY_PREFIX + "diverged"] = pa.array([e > DIVERGED_TOL for e in errs])
     return pa.table(cols)
 
 
-def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, seconds: float,
+def _summarise(task: str, rewards: list[str], found: dict[int, Fidelity], eps, seconds: float,
                config: RelabelConfig, names: dict[int, tuple[str, str]], resumed: int) -> TaskSummary:
-    found = {int(r["episode"]): Fidelity.of_row(r) for r in rows}
     obs_keys = sorted({k for f in found.values() for k in f.obs_err})
     max_err = {k: max(f.obs_err.get(k, 0.0) for f in found.values()) for k in obs_keys}
     worst = {ep: f.worst_obs_err for ep, f in found.items()}
@@ -206,7 +206,7 @@ def _summarise(task: str, rewards: list[str], rows: list[dict[str, Any]], eps, s
                 f"({len(over)} episodes over)", file=file, episode=demo, field="obs/" + key
             )
     return TaskSummary(
-        task=task, rewards=rewards, up_to_date=False, episodes=len(rows), resumed_shards=resumed,
+        task=task, rewards=rewards, up_to_date=False, episodes=len(found), resumed_shards=resumed,
         states=int(eps["length"].sum()),
         seconds=seconds, diverged=sum(v > DIVERGED_TOL for v in worst.values()), max_obs_err=max_err,
         reward_mismatch_episodes=sum(1 for f in found.values() if (f.reward_mismatch or 0) > 0),
