@@ -61,8 +61,9 @@ bench: install $(ORACLE)
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,bench]'
 	$(BIN)/python -m benchmarks.run
 
-# LeRobot's own loader on exports of a generated store and of an image store, from a venv of its own
-# (LeRobot needs numpy>=2 and rerun-sdk>=0.24). Everything --no-deps from pinned lists over the CPU torch on disk;
+# LeRobot's own loader on exports of a generated store, an image store and a video store (--video), from a venv of
+# its own (LeRobot needs numpy>=2 and rerun-sdk>=0.24); its video decoder, torchcodec, needs the system's FFmpeg
+# libraries (Debian's ffmpeg, installed with apt-get where missing). Everything --no-deps from pinned lists over the CPU torch on disk;
 # torchvision's wheel is built against CUDA torch, so its C-op registrations are emptied (the check uses none).
 LRVENV  := .venv-lerobot
 LRSTAMP := $(LRVENV)/.installed
@@ -77,6 +78,8 @@ $(LRSTAMP): scripts/lerobot-requirements.txt
 	touch $(LRSTAMP)
 
 check-lerobot: install $(LRSTAMP)
+	command -v ffmpeg >/dev/null || \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends ffmpeg)
 	CHECK=$(CHECK) DT=$(BIN)/dtdata PY=$(BIN)/python LRPY=$(LRVENV)/bin/python bash scripts/check_lerobot.sh
 
 # Minari's own loader, sampling and filtering, and d3rlpy's offline training (IQL, CQL) on Minari exports of a

@@ -160,6 +160,9 @@ def export(
     state_keys: Annotated[str | None, typer.Option("--state-keys", help="lerobot: comma-separated low-dim obs keys of observation.state.")] = None,
     fps: Annotated[int, typer.Option(help="lerobot: frames per second (timestamps).")] = 20,
     task_text: Annotated[str | None, typer.Option("--task-text", help="lerobot: the task's text (default: the env name).")] = None,
+    video: Annotated[bool, typer.Option("--video", help=(
+        "lerobot: cameras as LeRobot video features (AV1 mp4, LeRobot's default encoding; lossy) rather than "
+        "PNG images; needs the video extra."))] = False,
     dataset_id: Annotated[str | None, typer.Option("--dataset-id", help=(
         "minari: the dataset id, (namespace/)name-vN (default: dtdata/<task>/<reward>-v0)."))] = None,
     as_json: JsonOpt = False,
@@ -170,7 +173,8 @@ def export(
     keys = tuple(k.strip() for k in state_keys.split(",")) if state_keys is not None else None
     result = _call(lambda: pipeline.run(pipeline.ExportConfig(
         store, out=out_file, source=source, file=file, task=task, format=format, force=force, select=select,
-        where=where, reward=reward, state_keys=keys, fps=fps, task_text=task_text, dataset_id=dataset_id)))
+        where=where, reward=reward, state_keys=keys, fps=fps, task_text=task_text, dataset_id=dataset_id,
+        video=video)))
     if format == "minari":
         summary = {"path": str(result.path), "dataset_id": result.dataset_id, "task": result.task,
                    "episodes": result.episodes, "steps": result.steps, "reward": result.reward,
@@ -189,12 +193,13 @@ def export(
     if format == "lerobot":
         summary = {"path": str(result.path), "task": result.task, "episodes": result.episodes,
                    "frames": result.frames, "reward": result.reward, "state_keys": list(result.state_keys),
-                   "cameras": list(result.cameras)}
+                   "cameras": list(result.cameras), "video": result.video}
         if as_json:
             _print_json(summary)
             return
+        cams = ', '.join(result.cameras) or 'none'
         out.print(f"wrote {result.path} (LeRobot v3.0: {result.episodes} episodes, {result.frames} frames, "
-                  f"reward {result.reward}, cameras {', '.join(result.cameras) or 'none'})")
+                  f"reward {result.reward}, cameras {cams}{' as videos' if result.video else ''})")
         return
     if as_json:
         _print_json({"path": str(result.path), "source_file": result.source_file, "episodes": result.episodes,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -276,6 +277,7 @@ def test_force_replaces_a_previous_export(store, tmp_path):
     (["--select", "nope"], 2, "no selection or filter key 'nope'"),
     (["--fps", "0"], 2, "--fps"),
     (["--task", "can"], 1, "no task 'can'"),
+    (["--video"], 2, "--video: task 'lift' has no camera observations to encode"),
 ])
 def test_bad_options_fail_cleanly(store, tmp_path, args, code, words):
     before = snapshot(store)
@@ -291,6 +293,9 @@ def test_bad_options_fail_cleanly(store, tmp_path, args, code, words):
 def test_lerobot_options_need_the_lerobot_format(store, tmp_path):
     result = runner.invoke(app, ["export", str(store), "--reward", "dense", "--out", str(tmp_path / "x.hdf5")])
     assert result.exit_code == 2 and "--reward applies to --format lerobot only" in result.stderr
+    for fmt in ("robomimic", "minari"):
+        result = runner.invoke(app, ["export", str(store), "--format", fmt, "--video", "--out", str(tmp_path / "x")])
+        assert result.exit_code == 2 and "--video applies to --format lerobot only" in result.stderr
     result = runner.invoke(app, ["export", str(store), "--format", "lerobot"])
     assert result.exit_code == 2 and "--out" in result.stderr
     assert not (tmp_path / "x.hdf5").exists()
@@ -315,5 +320,186 @@ def test_a_failure_while_writing_leaves_no_output_and_keeps_the_old_one(image_st
     export(ExportConfig(image_store, out=out, format="lerobot"))
     before = snapshot(out)
     result = runner.invoke(app, ["export", str(broken), "--format", "lerobot", "--out", str(out), "--force"])
+    assert result.exit_code == 1
+    assert snapshot(out) == before and [p.name for p in out.parent.iterdir()] == ["ds"]
+
+
+# --- --video: cameras as LeRobot video features ---------------------------------------------------------------
+
+#: the largest mean absolute error, in uint8 levels, of an episode's decoded frames against the stored ones
+#: (AV1 at crf 30, yuv420p, 84x84). Measured on the fixture's frames (tests/image_store.py's flat colours and a
+#: step-coded square): per episode 2.1 to 3.3 (agentview 3.00 over all frames, eye-in-hand 2.31), the largest
+#: single pixel off by 107, at the edges between saturated colours that 4:2:0 chroma subsampling blurs; on
+#: rendered Lift frames (`make check-lerobot`) 1.6 to 2.1. The bound leaves margin for another SVT-AV1 build.
+VIDEO_MAE_BOUND = 5.0
+VIDEO_CAMS = ("observation.images.agentview", "observation.images.robot0_eye_in_hand")
+
+
+@pytest.fixture(scope="module")
+def video_store(tmp_path_factory):
+    """Four episodes (7, 12, 5 and 30 steps) with two 84x84 cameras of tests/image_store.py's step-coded frames."""
+    from tests.image_store import add_cameras as add_coded_cameras
+
+    tmp = tmp_path_factory.mktemp("lerobot-video")
+    src = make_file(tmp / "plain.hdf5", 4, lengths=[7, 12, 5, 30])
+    return convert(ConvertConfig((add_coded_cameras(src, tmp / "lift_ph.hdf5"),), tmp / "store")).store
+
+
+@pytest.fixture(scope="module")
+def video_export(video_store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lerobot-video-out") / "ds"
+    export(ExportConfig(video_store, out=out, format="lerobot", fps=10, video=True))
+    return out
+
+
+def _decode(path: Path) -> tuple[np.ndarray, np.ndarray, list[bool]]:
+    """Every frame of an mp4 with PyAV: (seconds [F], rgb uint8 [F, H, W, 3], key frame or not [F])."""
+    import av
+
+    with av.open(str(path)) as container:
+        frames = list(container.decode(container.streams.video[0]))
+    return (np.array([float(f.pts * f.time_base) for f in frames]),
+            np.stack([f.to_ndarray(format="rgb24") for f in frames]), [f.key_frame for f in frames])
+
+
+def _stored_frames(store: Path, column: str, episode: int) -> np.ndarray:
+    steps = Store.open(store).read_steps("lift", [column], episodes=[episode]).sort_by("step")
+    return column_to_numpy(steps[column], (84, 84, 3))
+
+
+def test_video_layout_info_and_episode_columns(video_export, video_store):
+    files = sorted(str(p.relative_to(video_export)) for p in video_export.rglob("*") if p.is_file())
+    assert files == ["data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet",
+                     "meta/info.json", "meta/stats.json", "meta/tasks.parquet",
+                     *(f"videos/{c}/chunk-000/file-000.mp4" for c in VIDEO_CAMS)]
+    info = json.loads((video_export / lr.INFO_PATH).read_text())
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    assert info["video_files_size_in_mb"] == 200 and (info["total_episodes"], info["total_frames"]) == (4, 54)
+    for cam in VIDEO_CAMS:
+        assert info["features"][cam] == {
+            "dtype": "video", "shape": [84, 84, 3], "names": ["height", "width", "channels"],
+            "info": {"video.height": 84, "video.width": 84, "video.codec": "av1", "video.pix_fmt": "yuv420p",
+                     "video.is_depth_map": False, "video.fps": 10, "video.channels": 3, "has_audio": False}}
+    schema = pq.read_schema(video_export / "data/chunk-000/file-000.parquet")
+    assert schema.names == [k for k, f in info["features"].items() if f["dtype"] != "video"]
+    assert not set(VIDEO_CAMS) & set(json.loads(schema.metadata[b"huggingface"])["info"]["features"])
+    eps = pq.read_table(video_export / lr.EPISODES_PATH).to_pydict()
+    ends = np.cumsum(eps["length"]) / 10
+    for cam in VIDEO_CAMS:
+        assert eps[f"videos/{cam}/chunk_index"] == [0] * 4 and eps[f"videos/{cam}/file_index"] == [0] * 4
+        np.testing.assert_allclose(eps[f"videos/{cam}/from_timestamp"], np.r_[0, ends[:-1]], atol=1e-12)
+        np.testing.assert_allclose(eps[f"videos/{cam}/to_timestamp"], ends, atol=1e-12)
+    # statistics of the frames as stored (before encoding), as for image features
+    stats = json.loads((video_export / lr.STATS_PATH).read_text())
+    frames = [_stored_frames(video_store, "obs.agentview_image", e) for e in eps["dtdata_episode"]]
+    assert stats[VIDEO_CAMS[0]]["count"] == [54]
+    np.testing.assert_allclose(np.asarray(stats[VIDEO_CAMS[0]]["mean"]).ravel(),
+                               (np.concatenate(frames) / 255).mean((0, 1, 2)), rtol=1e-9)
+    mean = np.asarray(eps[f"stats/{VIDEO_CAMS[0]}/mean"][1])
+    assert mean.shape == (3, 1, 1) and eps[f"stats/{VIDEO_CAMS[0]}/count"][1] == [12]
+    np.testing.assert_allclose(mean.ravel(), (frames[1] / 255).mean((0, 1, 2)), rtol=1e-12)
+
+
+def test_video_frames_decode_back_close_to_the_store(video_export, video_store):
+    """Each episode's frames, decoded with PyAV between its from/to timestamps: as many as the store holds, in
+    order (each frame's step-coded grey square reads its own step), each episode starting on a key frame, and
+    within VIDEO_MAE_BOUND of the stored frames on average."""
+    from tests.image_store import step_grey, synthetic_frames
+
+    eps = pq.read_table(video_export / lr.EPISODES_PATH).to_pydict()
+    for cam, col in zip(VIDEO_CAMS, ("obs.agentview_image", "obs.robot0_eye_in_hand_image"), strict=True):
+        seconds, decoded, key = _decode(video_export / f"videos/{cam}/chunk-000/file-000.mp4")
+        assert len(seconds) == sum(eps["length"])
+        errors = []
+        for i, n in enumerate(eps["length"]):
+            lo, hi = eps[f"videos/{cam}/from_timestamp"][i], eps[f"videos/{cam}/to_timestamp"][i]
+            mine = np.flatnonzero((seconds >= lo - 1e-4) & (seconds < hi - 1e-4))
+            assert len(mine) == n and key[mine[0]], (cam, i)
+            np.testing.assert_allclose(seconds[mine] - lo, np.arange(n) / 10, atol=1e-4)
+            want = _stored_frames(video_store, col, eps["dtdata_episode"][i])
+            np.testing.assert_array_equal(want, synthetic_frames(n, col.removeprefix("obs.").removesuffix("_image"), i))
+            got = decoded[mine]
+            assert all(abs(step_grey(g) - step_grey(w)) < 8 for g, w in zip(got, want, strict=True)), (cam, i)
+            errors.append(np.abs(got.astype(int) - want).mean())
+        assert max(errors) < VIDEO_MAE_BOUND, (cam, errors)
+
+
+def test_video_files_roll_over_and_episodes_point_at_theirs(tmp_path):
+    """A new file once the current one would reach video_files_size_in_mb (0 here: one episode per file), each
+    episode then starting at 0 s in its own file; the data files are not split by it."""
+    from tests.image_store import synthetic_frames
+
+    feats = {"action": lr.Feature("float32", (2,)), "cam": lr.Feature("video", (84, 84, 3))}
+    writer = lr.LeRobotWriter(tmp_path, feats, fps=20, robot_type=None, tasks=["t"], video_file_size_in_mb=0)
+    for i, n in enumerate((3, 2, 4)):
+        writer.add_episode({"action": np.zeros((n, 2), np.float32), "cam": synthetic_frames(n, "agentview", i)}, 0, {})
+    info = writer.close()
+    eps = pq.read_table(tmp_path / lr.EPISODES_PATH).to_pydict()
+    assert eps["videos/cam/file_index"] == [0, 1, 2] and eps["data/file_index"] == [0, 0, 0]
+    assert eps["videos/cam/from_timestamp"] == [0.0] * 3 and eps["videos/cam/to_timestamp"] == [0.15, 0.1, 0.2]
+    assert info["video_files_size_in_mb"] == 0 and info["features"]["cam"]["info"]["video.fps"] == 20
+    for i, n in enumerate((3, 2, 4)):
+        assert len(_decode(tmp_path / f"videos/cam/chunk-000/file-{i:03d}.mp4")[0]) == n
+
+
+def test_video_without_pyav_names_the_extra(video_store, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "av", None)  # `import av` now fails as if it were not installed
+    out = tmp_path / "out" / "ds"
+    result = runner.invoke(app, ["export", str(video_store), "--format", "lerobot", "--out", str(out), "--video"])
+    assert result.exit_code == 2
+    assert result.stderr == "error: --video needs the video extra (PyAV): pip install 'dtdata[video]'\n"
+    assert not out.parent.exists()
+
+
+@pytest.mark.parametrize("size", [33, 84])
+def test_video_needs_rgb_cameras_of_even_size(tmp_path, size):
+    """An odd-sized camera cannot be a yuv420p video; a single-channel one is not an RGB video: one error, nothing
+    written (export them without --video, as images)."""
+    from tests.image_store import add_cameras as add_coded_cameras
+
+    src = add_coded_cameras(make_file(tmp_path / "plain.hdf5", 1, lengths=[3]), tmp_path / "lift_ph.hdf5", size=size,
+                            cameras=("agentview",))
+    if size == 84:  # a grey camera: keep one channel
+        import h5py
+
+        with h5py.File(src, "r+") as h5:
+            frames = h5["data/demo_0/obs/agentview_image"][()]
+            del h5["data/demo_0/obs/agentview_image"]
+            h5["data/demo_0/obs/agentview_image"] = frames[..., :1]
+    store = convert(ConvertConfig((src,), tmp_path / "store")).store
+    out = tmp_path / "out" / "ds"
+    result = runner.invoke(app, ["export", str(store), "--format", "lerobot", "--out", str(out), "--video"])
+    assert result.exit_code == 2, result.output
+    shape = f"{size}x{size}x3" if size == 33 else "84x84x1"
+    assert result.stderr.startswith(f"error: --video: camera 'obs.agentview_image' is {shape};")
+    assert len(result.stderr.splitlines()) == 1 and not out.parent.exists()
+
+
+def test_a_failure_while_encoding_videos_leaves_no_output_and_keeps_the_old_one(tmp_path):
+    """Two files, the second's frames part short of rows: the first file's episodes are encoded into open video
+    files before the second's fails. One error line, exit 1, no DIR and no staging folder; with --force a
+    previous export stays as it was."""
+    import shutil
+
+    from tests.image_store import add_cameras as add_coded_cameras
+
+    files = [add_coded_cameras(make_file(tmp_path / f"plain_{s}.hdf5", 2, lengths=[6, 4]), tmp_path / f"lift_{s}.hdf5")
+             for s in ("ph", "mh")]
+    good = convert(ConvertConfig(tuple(files), tmp_path / "good")).store
+    broken = tmp_path / "store"
+    shutil.copytree(good, broken, symlinks=True)
+    entries = Store.open(broken).files("lift")
+    assert [e.name for e in entries] == ["lift_ph.hdf5", "lift_mh.hdf5"]  # exported in this order
+    frames = Store.open(broken).resolve(entries[1].frames_part)
+    table = pq.read_table(frames)
+    pq.write_table(table.slice(0, table.num_rows - 2), frames)
+    out = tmp_path / "out" / "ds"
+    args = ["export", str(broken), "--format", "lerobot", "--video", "--out", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 1 and len(result.stderr.splitlines()) == 1 and "frames part" in result.stderr
+    assert not out.exists() and not any(out.parent.iterdir())
+    export(ExportConfig(good, out=out, format="lerobot", video=True))
+    before = snapshot(out)
+    result = runner.invoke(app, [*args, "--force"])
     assert result.exit_code == 1
     assert snapshot(out) == before and [p.name for p in out.parent.iterdir()] == ["ds"]

@@ -122,7 +122,7 @@ def test_the_import_graph_has_no_cycle():
 #: modules heavy enough to import only where used (each costs tens of milliseconds to seconds): the only ones a
 #: function may import; "rich.progress" and the standard library's process pools (15 ms) because the CLI's own
 #: import must stay at typer and rich's core
-HEAVY = {"h5py", "matplotlib", "mujoco", "numpy", "PIL", "polars", "pyarrow", "ray", "rerun", "rich.progress",
+HEAVY = {"av", "h5py", "matplotlib", "mujoco", "numpy", "PIL", "polars", "pyarrow", "ray", "rerun", "rich.progress",
          "robosuite", "scipy", "torch", "multiprocessing", "concurrent.futures"}
 
 

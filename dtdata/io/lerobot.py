@@ -4,14 +4,15 @@
 Layout (LeRobot's `datasets/utils.py`): `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`,
 `meta/episodes/chunk-000/file-000.parquet` and `data/chunk-XXX/file-XXX.parquet`, a new data file once one
 passes `data_files_size_in_mb`. Camera frames are LeRobot image features: PNG bytes in the data files
-(`struct<bytes, path>`, as Hugging Face `datasets.Image` stores them), exactly as the store holds them.
+(`struct<bytes, path>`, as Hugging Face `datasets.Image` stores them), exactly as the store holds them; or
+video features (dtype "video"): AV1 mp4 files under `videos/`, not in the data files (io/lerobot_video.py).
 
 Statistics are computed while writing, in bounded memory, of the dataset (`meta/stats.json`) and of each episode
 (`stats/<feature>/<stat>` columns of `meta/episodes`, as LeRobot's writer adds them): min, max, mean, std
 (population) and count exactly;
 the quantiles q01..q99 of a low-dim feature from a uniform reservoir of at most `RESERVOIR_ROWS` frames
-(exact when the dataset is no longer), those of an image feature exactly, from per-channel histograms of its
-256 levels.
+(exact when the dataset is no longer), those of an image or video feature exactly, from per-channel histograms
+of its 256 levels (of the frames as the store holds them, before any encoding, as LeRobot computes them).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from dtdata.io import lerobot_video
+
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
 DATA_FILE_SIZE_IN_MB = 100
@@ -41,11 +44,13 @@ RESERVOIR_ROWS = 50_000
 #: the columns LeRobot adds to every frame
 INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+#: feature dtypes of camera frames, uint8 [N, H, W, C]
+FRAME_DTYPES = ("image", "video")
 
 
 @dataclass(frozen=True)
 class Feature:
-    """One entry of info.json's `features`: dtype "float32", "int64", "bool" or "image"; shape; names."""
+    """One entry of info.json's `features`: dtype "float32", "int64", "bool", "image" or "video"; shape; names."""
 
     dtype: str
     shape: tuple[int, ...]
@@ -53,6 +58,10 @@ class Feature:
 
     def to_dict(self) -> dict[str, Any]:
         return {"dtype": self.dtype, "shape": list(self.shape), "names": self.names}
+
+    @property
+    def is_frames(self) -> bool:
+        return self.dtype in FRAME_DTYPES
 
     @property
     def arrow_type(self) -> pa.DataType:
@@ -163,9 +172,13 @@ def episode_stat_columns(name: str, feature: Feature, arr: np.ndarray) -> dict[s
     (`save_episode`: `flatten_dict({"stats": episode_stats})`): a `stats/<feature>/<stat>` column per statistic,
     of the same shapes as stats.json's; `dataset_tools.delete_episodes` and `aggregate_stats` rebuild stats.json
     from them."""
-    stats = ImageStats(feature.shape[-1]) if feature.dtype == "image" else LowDimStats(int(np.prod(feature.shape)))
+    stats = _new_stats(feature)
     stats.update(arr)
     return {f"stats/{name}/{k}": v for k, v in stats.result().items()}
+
+
+def _new_stats(feature: Feature) -> LowDimStats | ImageStats:
+    return ImageStats(feature.shape[-1]) if feature.is_frames else LowDimStats(int(np.prod(feature.shape)))
 
 
 def quantile_key(q: float) -> str:
@@ -183,12 +196,14 @@ def encode_png(frame: np.ndarray) -> bytes:
 class LeRobotWriter:
     """Writes a LeRobot v3.0 dataset into `root` (a fresh folder), one episode at a time.
 
-    `add_episode` takes one episode's feature columns (numpy, [N, ...]; image features uint8 [N, H, W, C])
-    and its extra episode-metadata columns; `close` writes the metadata. Holds one episode and the statistics.
+    `add_episode` takes one episode's feature columns (numpy, [N, ...]; image and video features uint8
+    [N, H, W, C]) and its extra episode-metadata columns; `close` writes the metadata. Holds one episode, the
+    statistics and, per video feature, one open video file.
     """
 
     def __init__(self, root: Path, features: dict[str, Feature], *, fps: int, robot_type: str | None,
-                 tasks: Sequence[str], data_file_size_in_mb: int = DATA_FILE_SIZE_IN_MB) -> None:
+                 tasks: Sequence[str], data_file_size_in_mb: int = DATA_FILE_SIZE_IN_MB,
+                 video_file_size_in_mb: int = VIDEO_FILE_SIZE_IN_MB) -> None:
         bad = [k for k in features if "/" in k or k in INDEX_FEATURES]
         if bad:
             raise ValueError(f"feature name {bad[0]!r} is reserved or holds '/'")
@@ -196,13 +211,17 @@ class LeRobotWriter:
         self.features = {**features, **index_features()}
         self.fps, self.robot_type, self.tasks = fps, robot_type, list(tasks)
         self.max_bytes = data_file_size_in_mb * 2**20
-        hf = {"info": {"features": {k: f.hf_dict() for k, f in self.features.items()}}}
-        self.schema = pa.schema([(k, f.arrow_type) for k, f in self.features.items()],
+        self.video_mb = video_file_size_in_mb
+        # video features live in videos/, not in the data files (LeRobot's `get_hf_features_from_features`)
+        in_data = {k: f for k, f in self.features.items() if f.dtype != "video"}
+        hf = {"info": {"features": {k: f.hf_dict() for k, f in in_data.items()}}}
+        self.schema = pa.schema([(k, f.arrow_type) for k, f in in_data.items()],
                                 metadata={"huggingface": json.dumps(hf)})
-        self.stats: dict[str, LowDimStats | ImageStats] = {
-            k: ImageStats(f.shape[-1]) if f.dtype == "image" else LowDimStats(int(np.prod(f.shape)))
-            for k, f in self.features.items()
-        }
+        self.stats: dict[str, LowDimStats | ImageStats] = {k: _new_stats(f) for k, f in self.features.items()}
+        self.videos = {k: lerobot_video.VideoWriter(self.root, k, fps=fps, max_bytes=video_file_size_in_mb * 2**20,
+                                                    chunks_size=CHUNKS_SIZE)
+                       for k, f in self.features.items() if f.dtype == "video"}
+        self.video_info: dict[str, dict[str, Any]] = {}
         self.episodes: list[dict[str, Any]] = []
         self.frames = 0
         self.chunk = self.file = 0
@@ -222,11 +241,15 @@ class LeRobotWriter:
         values["task_index"] = np.full(n, task_index, dtype=np.int64)
         arrays = []
         episode_stats: dict[str, Any] = {}
+        video_columns: dict[str, Any] = {}
         for name, feature in self.features.items():
-            arr = values[name] if feature.dtype == "image" else np.asarray(values[name], np.dtype(feature.dtype))
-            self.stats[name].update(arr)  # of the values as written
+            arr = values[name] if feature.is_frames else np.asarray(values[name], np.dtype(feature.dtype))
+            self.stats[name].update(arr)  # of the values as written (video: as given to the encoder)
             episode_stats.update(episode_stat_columns(name, feature, arr))
-            arrays.append(self._to_arrow(arr, feature))
+            if feature.dtype == "video":
+                video_columns.update(self.videos[name].add_episode(arr))
+            else:
+                arrays.append(self._to_arrow(arr, feature))
         table = pa.Table.from_arrays(arrays, schema=self.schema)
         if self.writer is None:
             path = self.root / DATA_PATH.format(chunk_index=self.chunk, file_index=self.file)
@@ -238,7 +261,8 @@ class LeRobotWriter:
             "episode_index": ep, "tasks": [self.tasks[task_index]], "length": n,
             "data/chunk_index": self.chunk, "data/file_index": self.file,
             "dataset_from_index": self.frames, "dataset_to_index": self.frames + n,
-            "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **extra, **episode_stats,
+            **video_columns, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **extra,
+            **episode_stats,
         })
         self.frames += n
 
@@ -258,10 +282,22 @@ class LeRobotWriter:
         if self.file == CHUNKS_SIZE:
             self.chunk, self.file = self.chunk + 1, 0
 
+    def abort(self) -> None:
+        """Close the open files without writing meta/ (the caller removes the folder)."""
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        for video in self.videos.values():
+            video.abort()
+
     def close(self) -> dict[str, Any]:
         """Write meta/: episodes, tasks, stats and info. Returns info."""
         if self.writer is not None:
             self.writer.close()
+        for key, video in self.videos.items():
+            info = video.close()
+            if info is not None:
+                self.video_info[key] = info
         meta = self.root / "meta"
         (meta / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(self.episodes), self.root / EPISODES_PATH)
@@ -281,13 +317,19 @@ class LeRobotWriter:
             "total_tasks": len(self.tasks),
             "chunks_size": CHUNKS_SIZE,
             "data_files_size_in_mb": self.max_bytes // 2**20,
-            "video_files_size_in_mb": VIDEO_FILE_SIZE_IN_MB,
+            "video_files_size_in_mb": self.video_mb,
             "fps": self.fps,
             "splits": {"train": f"0:{len(self.episodes)}"},
             "data_path": DATA_PATH,
-            "video_path": None,
-            "features": {k: f.to_dict() for k, f in self.features.items()},
+            "video_path": lerobot_video.VIDEO_PATH if self.videos else None,
+            "features": {k: self._feature_dict(k, f) for k, f in self.features.items()},
         }
+
+    def _feature_dict(self, key: str, feature: Feature) -> dict[str, Any]:
+        out = feature.to_dict()
+        if feature.dtype == "video" and key in self.video_info:
+            out["info"] = self.video_info[key]  # as LeRobot's `update_video_info` reads it from file 0
+        return out
 
 
 def _write_tasks(tasks: Sequence[str], path: Path) -> None:

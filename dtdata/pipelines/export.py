@@ -39,15 +39,18 @@ class ExportConfig:
     state_keys: tuple[str, ...] | None = None  # low-dim obs keys of observation.state; None: robomimic's defaults
     fps: int = 20
     task_text: str | None = None  # the episodes' task text; None: the env name
+    video: bool = False  # --format lerobot: cameras as video features (AV1 mp4) rather than PNG images
     dataset_id: str | None = None  # --format minari only; None: dtdata/<task>/<reward>-v0
 
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
         lerobot_only = {"--select": self.select, "--where": self.where, "--reward": self.reward,
-                        "--state-keys": self.state_keys, "--task-text": self.task_text}
+                        "--state-keys": self.state_keys, "--task-text": self.task_text,
+                        "--video": self.video or None}
         if self.format == "minari":  # --select, --where and --reward choose episodes and rewards there too
-            lerobot_only = {"--state-keys": self.state_keys, "--task-text": self.task_text}
+            lerobot_only = {"--state-keys": self.state_keys, "--task-text": self.task_text,
+                            "--video": self.video or None}
             if self.where is not None and not self.where.strip():
                 raise ConfigError("--where is empty")
         elif self.dataset_id is not None:

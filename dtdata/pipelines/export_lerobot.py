@@ -3,9 +3,11 @@ states and episode quality kept.
 
 Frames: `observation.state` (the chosen low-dim obs keys side by side), `observation.environment_state` (the
 MuJoCo state), `action`, `next.reward` (a relabelled reward, or the recorded one), `next.done` (the episode's
-last frame), `next.success` (when rewards were relabelled) and one `observation.images.<camera>` image feature
-per camera, upright as stored. Episodes carry dtdata's episode columns (source, demo, success, return.*,
-percentile.*). Read a file's episodes a row group at a time; write into a staging folder renamed into place.
+last frame), `next.success` (when rewards were relabelled) and one `observation.images.<camera>` feature per
+camera, upright as stored: an image feature (PNG, lossless), or with `video` a video feature (AV1 mp4 files
+encoded as LeRobot encodes them, lossy; io/lerobot_video.py). Episodes carry dtdata's episode columns (source,
+demo, success, return.*, percentile.*). Read a file's episodes a row group at a time; write into a staging
+folder renamed into place.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from dtdata import schemas as S
 from dtdata.errors import ConfigError
 from dtdata.io import lerobot as lr
+from dtdata.io import lerobot_video
 from dtdata.io.atomic import swap_dir
 from dtdata.io.store import Store, column_to_numpy, episode_runs
 from dtdata.quality import store as quality_store
@@ -44,6 +47,7 @@ class LeRobotResult:
     reward: str
     state_keys: tuple[str, ...]
     cameras: tuple[str, ...]
+    video: bool = False  # cameras written as video features
 
 
 def run(config: Any) -> LeRobotResult:
@@ -63,7 +67,7 @@ def run(config: Any) -> LeRobotResult:
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return LeRobotResult(out, task, plan["episodes"].height, frames, plan["reward"], plan["state_keys"],
-                         plan["cameras"])
+                         plan["cameras"], video=config.video)
 
 
 def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
@@ -99,11 +103,27 @@ def _plan(store: Store, task: str, config: Any) -> dict[str, Any]:
     features[DONE] = lr.Feature("bool", (1,), None)
     if S.SUCCESS in schema.names:
         features[SUCCESS] = lr.Feature("bool", (1,), None)
+    if config.video:
+        _check_video(task, cameras, specs)
     for col in cameras:
-        features[IMAGE_PREFIX + _camera(col)] = lr.Feature("image", tuple(specs[col].shape), ["height", "width", "channels"])
+        features[IMAGE_PREFIX + _camera(col)] = lr.Feature("video" if config.video else "image",
+                                                           tuple(specs[col].shape), ["height", "width", "channels"])
     return {"episodes": episodes, "state_keys": tuple(keys), "reward": config.reward or S.RECORDED,
             "reward_col": reward_col, "cameras": tuple(_camera(c) for c in cameras), "camera_cols": cameras,
             "features": features, "env_name": meta.env_name, "env_args": meta.env_args()}
+
+
+def _check_video(task: str, cameras: tuple[str, ...], specs: dict[str, S.ColumnSpec]) -> None:
+    """--video needs PyAV and cameras it can encode: RGB (LeRobot's videos are), even sizes (yuv420p)."""
+    lerobot_video.require_av()
+    if not cameras:
+        raise ConfigError(f"--video: task {task!r} has no camera observations to encode (add some with "
+                          "`dtdata obs STORE --cameras CAM,...`, or export without --video)")
+    for col in cameras:
+        height, width, channels = specs[col].shape
+        if channels != 3 or height % 2 or width % 2:
+            raise ConfigError(f"--video: camera {col!r} is {height}x{width}x{channels}; a video needs 3 channels "
+                              "and an even height and width (export it without --video, as images)")
 
 
 def _width(spec: S.ColumnSpec) -> int:
@@ -125,6 +145,16 @@ def _write(store: Store, task: str, plan: dict[str, Any], root: Path, config: An
     robot_type = robots[0] if isinstance(robots, list) and robots else robots
     text = config.task_text or plan["env_name"]
     writer = lr.LeRobotWriter(root, features, fps=config.fps, robot_type=robot_type, tasks=[text])
+    try:
+        _write_episodes(store, task, plan, writer)
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
+    return writer.frames
+
+
+def _write_episodes(store: Store, task: str, plan: dict[str, Any], writer: lr.LeRobotWriter) -> None:
     state_cols = [f"obs.{k}" for k in plan["state_keys"]]
     columns = [*state_cols, S.ACTION, plan["reward_col"], *plan["camera_cols"]]
     columns += [c for c in (S.STATE, S.SUCCESS) if c in store.steps_schema(task).names]
@@ -142,8 +172,6 @@ def _write(store: Store, task: str, plan: dict[str, Any], root: Path, config: An
                 row = rows[int(part[S.EPISODE][0].as_py())]
                 writer.add_episode(_frame_columns(part, plan, specs), 0,
                                    {"dtdata_episode": row[S.EPISODE], **{c: row[c] for c in extra_cols}})
-    writer.close()
-    return writer.frames
 
 
 def _frame_columns(part, plan: dict[str, Any], specs: dict[str, S.ColumnSpec]) -> dict[str, np.ndarray]:
