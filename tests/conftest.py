@@ -62,6 +62,28 @@ def generated(tmp_path_factory) -> dict[str, Path]:
                   decode=lambda files: {k: Path(v) for k, v in files.items()})
 
 
+CAN_SIZES = {"ph": 2, "mh": 0, "mg": 2}  # each generated Can demo costs ~3-6 s
+
+
+@pytest.fixture(scope="session")
+def can_generated(tmp_path_factory) -> dict[str, Any]:
+    """`dtdata generate --task can --ph 2 --mh 0 --mg 2 --seed 0` by the CLI, once per session: its --json summary
+    ("doc") and its files by source ("ph", "mg", "mg_dense")."""
+    from typer.testing import CliRunner
+
+    from dtdata.cli import app
+
+    def build(out: Path) -> dict[str, Any]:
+        sizes = [f"--{k}={v}" for k, v in CAN_SIZES.items()]
+        res = CliRunner().invoke(app, ["generate", str(out), "--task", "can", *sizes, "--seed", "0", "--json"])
+        assert res.exit_code == 0, res.output
+        doc = json.loads(res.stdout)
+        return {"doc": doc, "files": {row["source"]: row["file"] for row in doc["rows"]}}
+
+    made = shared(tmp_path_factory, "can_generated", build)
+    return {"doc": made["doc"], "files": {k: Path(v) for k, v in made["files"].items()}}
+
+
 @pytest.fixture(scope="session")
 def generated_store(generated, tmp_path_factory) -> Path:
     """The generated PH, MH and MG (sparse) files converted into one store. Copy it before changing it."""

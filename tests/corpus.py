@@ -10,8 +10,10 @@ in robosuite 1.5.2 that module loads no input device at import), then, with robo
     ld_d0_shaped dataset_states_to_obs.py --done_mode 0 --shaped              (dense rewards)
     ld_d2_shaped dataset_states_to_obs.py --done_mode 2 --shaped
     image        dataset_states_to_obs.py --done_mode 2 --camera_names agentview robot0_eye_in_hand, 84x84
-                 on a collection of one demo (rendering costs ~70 ms a frame a camera on CPU; `--n 1` would
-                 keep masks naming demos the file lacks, which dtdata rejects as inconsistent)
+                 on a collection of one demo cut to its first IMAGE_STEPS steps (rendering costs ~70 ms a frame
+                 a camera on CPU: Can's whole demo took most of the corpus's build; robosuite's gatherer keeps
+                 only successful demos, so the cut is made after it; `--n 1` would keep masks naming demos the
+                 file lacks, which dtdata rejects as inconsistent)
     pre15        ld_d2 with the env_args of a robosuite 1.4 recording: robomimic v0.3's env_kwargs with a flat
                  OSC_POSE controller config, env_version 1.4.1 (robomimic itself cannot build this env under robosuite 1.5)
 
@@ -38,6 +40,7 @@ TASKS = {"lift": "Lift", "can": "PickPlaceCan"}
 DEMOS = {"lift": 3, "can": 2}
 MAX_STEPS = {"lift": 150, "can": 400}
 LINGER = 3  # steps recorded after the first success
+IMAGE_STEPS = 30  # the image file's one demo: the first steps of the first expert demo
 LOW_DIM = {
     "ld_d0": ["--done_mode", "0"],
     "ld_d2": ["--done_mode", "2"],
@@ -85,7 +88,7 @@ def load(out: Path) -> dict[str, dict[str, Path]]:
 
 def collect(task: str, out_dir: Path, n: int, seed: int) -> tuple[Path, Path]:
     """n scripted expert demos of `task` collected as robosuite's collect_human_demonstrations does, gathered
-    into out_dir/demo.hdf5, and the first of them alone into out_dir/one/demo.hdf5."""
+    into out_dir/demo.hdf5, and the first of them alone, cut to IMAGE_STEPS steps, into out_dir/one/demo.hdf5."""
     import robosuite as suite
     from robosuite.controllers import load_composite_controller_config
     from robosuite.scripts.collect_human_demonstrations import gather_demonstrations_as_hdf5
@@ -120,9 +123,22 @@ def collect(task: str, out_dir: Path, n: int, seed: int) -> tuple[Path, Path]:
     first = sorted(tmp.iterdir())[0]
     shutil.move(str(first), one / "episodes" / first.name)
     gather_demonstrations_as_hdf5(str(one / "episodes"), str(one), json.dumps(config))
+    cut(one / "demo.hdf5", IMAGE_STEPS)
     shutil.rmtree(tmp)
     shutil.rmtree(one / "episodes")
     return out_dir / "demo.hdf5", one / "demo.hdf5"
+
+
+def cut(path: Path, steps: int) -> None:
+    """Every demo in a gathered demo.hdf5 cut to its first `steps` states and actions."""
+    import h5py
+
+    with h5py.File(path, "a") as f:
+        for demo in f["data"].values():
+            for name in [k for k in demo if isinstance(demo[k], h5py.Dataset)]:
+                data = demo[name][:steps]
+                del demo[name]
+                demo.create_dataset(name, data=data)
 
 
 def robomimic_script(name: str, *args: str) -> None:

@@ -16,12 +16,12 @@ from dtdata import rewards as R
 from dtdata import schemas as S
 from dtdata.cli import app
 from dtdata.io.store import Store
+from tests.conftest import CAN_SIZES
 from tests.h5compare import differences
 from tests.oracles import check_final_steps_against_cut_oracle
 
 runner = CliRunner()
 TASK = "can"
-SIZES = {"ph": 2, "mh": 0, "mg": 2}  # each generated Can demo costs ~3-6 s
 
 
 def _cli(*args: str) -> dict:
@@ -31,13 +31,9 @@ def _cli(*args: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def can_files(tmp_path_factory) -> dict[str, Path]:
-    out = tmp_path_factory.mktemp("can_generated")
-    sizes = [f"--{k}={v}" for k, v in SIZES.items()]
-    doc = _cli("generate", str(out), "--task", TASK, *sizes, "--seed", "0")
-    files = {row["source"]: Path(row["file"]) for row in doc["rows"]}
-    assert set(files) == {"ph", "mg", "mg_dense"} and all(p.is_file() for p in files.values())
-    return files
+def can_files(can_generated) -> dict[str, Path]:
+    """`dtdata generate --task can` by the CLI (tests/conftest.py, shared with the other Can tests)."""
+    return can_generated["files"]
 
 
 @pytest.fixture(scope="module")
@@ -51,12 +47,16 @@ def can_store(can_files, tmp_path_factory) -> Path:
     return store
 
 
-def test_generate_writes_can_files(can_files):
+def test_generate_writes_can_files(can_generated, can_files):
     import h5py
+
+    rows = can_generated["doc"]["rows"]
+    assert {row["source"] for row in rows} == {"ph", "mg", "mg_dense"} == set(can_files)
+    assert all(p.is_file() for p in can_files.values())
 
     with h5py.File(can_files["ph"], "r") as h5:
         assert json.loads(h5["data"].attrs["env_args"])["env_name"] == "PickPlaceCan"
-        assert len(h5["data"]) == SIZES["ph"]
+        assert len(h5["data"]) == CAN_SIZES["ph"]
         demo = h5["data/demo_0"]
         assert demo["states"].shape[1] == 71 and demo["obs/object"].shape[1] == 14
 
@@ -67,7 +67,7 @@ def test_store_is_relabelled_ranked_and_selected(can_store):
     tm = store.task(TASK)
     assert set(tm["rewards"]) == set(R.REWARDS) and "top" in tm["selections"]
     eps = store.episodes(TASK)
-    assert eps.height == SIZES["ph"] + SIZES["mg"]
+    assert eps.height == CAN_SIZES["ph"] + CAN_SIZES["mg"]
     assert eps.filter(eps["source"] == "ph")["success"].all()  # the scripted expert lifts and places the can
     assert not eps["fidelity.diverged"].any()
     names = store.steps_schema(TASK).names
@@ -79,14 +79,14 @@ def test_store_is_relabelled_ranked_and_selected(can_store):
 def test_export_is_bit_exact_after_relabel_and_select(can_store, can_files, tmp_path, source):
     out = tmp_path / f"{source}.hdf5"
     doc = _cli("export", str(can_store), "--source", source, "--out", str(out))
-    assert doc["episodes"] == SIZES[source]
+    assert doc["episodes"] == CAN_SIZES[source]
     assert differences(can_files[source], out) == []
 
 
 @pytest.mark.parametrize("source", ["ph", "mg"])
 def test_final_step_equals_recorded_next_state(can_files, tmp_path, source):
     errors = check_final_steps_against_cut_oracle(can_files[source], tmp_path)
-    assert len(errors) == SIZES[source]
+    assert len(errors) == CAN_SIZES[source]
 
 
 def test_model_patcher_on_can_models(can_files):

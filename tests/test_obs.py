@@ -117,18 +117,15 @@ def test_images_equal_robomimic(generated, tmp_path):
     assert s.task("lift")["obs"]["columns"]["obs.agentview_image"]["renderer"] in ("egl", "osmesa")
 
 
-def test_fresh_mode_on_can_gives_two_pass_values(tmp_path):
+def test_fresh_mode_on_can_gives_two_pass_values(can_generated, tmp_path):
     """Can's object-to-eef sensors read the can pose before it is updated: robomimic's single pass lags (and
     --mode robomimic lags as it does, bit for bit), two passes of robosuite's own observables give the current
     state's values, and so does --mode fresh."""
     import robosuite  # noqa: F401  (robosuite's own observables are the oracle here)
 
-    from dtdata.pipelines.generate import GenerateConfig
-    from dtdata.pipelines.generate import run as generate
     from dtdata.sim import env as E
 
-    files = generate(GenerateConfig(out_dir=tmp_path / "gen", task="can", ph=2, mh=0, mg=0, seed=0)).files
-    raw = states_only(files["ph"], tmp_path / "raw.hdf5", steps=40)
+    raw = states_only(can_generated["files"]["ph"], tmp_path / "raw.hdf5", steps=40)
     store = _store_of(raw, tmp_path / "store")
     _cli("obs", store, "--mode", "fresh", "--keys", "object")
     fresh = _column(store, "can", "obs.object")

@@ -42,18 +42,10 @@ def robomimic_extract_all(jobs: list[tuple[Path, str, int, bool]], work: Path) -
 
 
 @pytest.fixture(scope="module")
-def can_generated(tmp_path_factory) -> dict[str, Path]:
-    from dtdata.pipelines.generate import GenerateConfig, run
-
-    out = tmp_path_factory.mktemp("can_generated")
-    return run(GenerateConfig(out_dir=out, task="can", ph=1, mh=0, mg=2, seed=0)).files
-
-
-@pytest.fixture(scope="module")
 def oracle_pairs(generated, can_generated, tmp_path_factory) -> dict[tuple[str, str], tuple[Path, Path]]:
     """(task, kind) -> (generated file, robomimic's extraction of its states), in a folder of their own."""
     keys, jobs = [], []
-    for task, files in (("lift", generated), ("can", can_generated)):
+    for task, files in (("lift", generated), ("can", can_generated["files"])):
         out = tmp_path_factory.mktemp(f"oracle_{task}")
         for kind, path in files.items():
             ours = Path(shutil.copy(path, out / path.name))
@@ -209,9 +201,10 @@ def test_perturbed_state_is_caught(oracle_pairs, tmp_path):
     with pytest.raises(SimulationError, match="replay deviates"):
         relabel(RelabelConfig(store, strict=1e-3))
     relabel(RelabelConfig(store))
-    eps = Store.open(store).episodes("can")
-    assert eps["fidelity.obs_mode"].to_list() == ["diverged"]
-    assert eps["fidelity.diverged"].to_list() == [True]
+    eps = Store.open(store).episodes("can").sort("demo")  # demo_0 holds the moved can, demo_1 is untouched
+    assert eps["demo"].to_list() == ["demo_0", "demo_1"]
+    assert eps["fidelity.obs_mode"].to_list() == ["diverged", "robomimic"]
+    assert eps["fidelity.diverged"].to_list() == [True, False]
     assert eps["fidelity.obs_err.object"][0] > 5e-3
 
 
