@@ -166,7 +166,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
             lines.append("")
         if len(task["ranking"]) > 1:
             lines += ["### Which return picks the best %BC data (%BC 25% by steps)", "", *_rows_table(task["ranking"]), ""]
-        lines += ["### The seed's findings here", "", *findings(task), ""]
+        found = findings(task) or ["- none yet: no finding has both of its rows run."]
+        lines += ["### The seed's findings here", "", *found, ""]
     lines += ["## Time per command (summed over sittings)", "", "| command | seconds |", "|---|---|"]
     lines += [f"| {what} | {s:.0f} |" for what, s in meta["timings"]]
     path.write_text("\n".join(lines) + "\n")
