@@ -166,11 +166,16 @@ class WindowSampler:
         local = end[:, None] + k[None, :]  # [B, K] step within episode
         mask = local >= 0  # [B, K]
         rows = np.where(mask, self._offsets[episode][:, None] + local, self._pad_row)  # [B, K]
+        flat = rows.ravel()
+
+        def gather(table: np.ndarray) -> np.ndarray:  # table[rows]; np.take of flat rows is about twice as fast
+            return np.take(table, flat, axis=0).reshape(*rows.shape, table.shape[1])
+
         return Windows(
-            states=self._states[rows],
-            actions=self._actions[rows],
-            prev_actions=self._prev[rows],
-            rtg=self._rtg[rows],
+            states=gather(self._states),
+            actions=gather(self._actions),
+            prev_actions=gather(self._prev),
+            rtg=gather(self._rtg),
             timesteps=np.where(mask, local, 0),
             mask=mask,
         )
