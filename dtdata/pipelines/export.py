@@ -45,16 +45,14 @@ class ExportConfig:
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
-        lerobot_only = {"--select": self.select, "--where": self.where, "--reward": self.reward,
-                        "--state-keys": self.state_keys, "--task-text": self.task_text,
-                        "--video": self.video or None}
+        lerobot_only = {"--state-keys": self.state_keys, "--task-text": self.task_text, "--video": self.video or None}
         if self.format == "minari":  # --select, --where and --reward choose episodes and rewards there too
-            lerobot_only = {"--state-keys": self.state_keys, "--task-text": self.task_text,
-                            "--video": self.video or None}
             if self.where is not None and not self.where.strip():
                 raise ConfigError("--where is empty")
-        elif self.dataset_id is not None:
-            raise ConfigError("--dataset-id applies to --format minari only")
+        else:
+            if self.dataset_id is not None:
+                raise ConfigError("--dataset-id applies to --format minari only")
+            lerobot_only = {"--select": self.select, "--where": self.where, "--reward": self.reward, **lerobot_only}
         given = [k for k, v in lerobot_only.items() if v is not None]
         if self.format != "lerobot" and given:
             raise ConfigError(f"{given[0]} applies to --format lerobot only")
