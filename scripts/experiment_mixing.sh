@@ -13,7 +13,9 @@ DT=${DT:-.venv/bin/dtdata}
 TASK=${TASK:-lift}  # can, once `python scripts/reproduce.py --tasks can` has made its store and runs
 STORE=$OUT/$TASK/store
 WORK=$OUT/$TASK/mixing
-BUDGET=(--epochs 10 --min-steps 1500 --max-steps 4000 --eval-episodes 50 --eval-seed 100000 --workers 2)
+# the BC row's own budget and evaluation options: what its command had after `--seed N`
+read -r -a BUDGET < <(python3 -c 'import json, sys; c = json.load(open(sys.argv[1]))["command"]
+print(" ".join(c[c.index("--seed") + 2:]))' "$OUT/$TASK/runs/bc/seed0/reproduce.json")
 mkdir -p "$WORK"
 if [ ! -f "$WORK/first/rollouts/manifest.json" ]; then
   rm -rf "$WORK/first"

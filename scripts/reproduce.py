@@ -4,7 +4,8 @@ Data at robomimic's tier proportions: Lift 20 / 30 / 150 PH / MH / MG demos (rob
 tenth), Can 20 / 30 / 390 (its 200 / 300 / 3900). Every row is trained with 3 seeds (`--seed 0, 1, 2`) and each
 run is evaluated on the same 50 episodes, env seeds 100000-100049: a range used for nothing but this table (the
 sizes, budgets and learning rate were chosen on seeds 0-49 and 1000-1049 in earlier tables). Training length
-follows the data: BUDGET epochs of the row's training steps, within MIN_STEPS and MAX_STEPS.
+follows the data: BUDGET epochs of the row's training steps, within MIN_STEPS and the task's MAX_STEPS (a bound
+on cost that no row of the full table reaches: Lift-All's 10 epochs are 3,501 steps, Can-All's 15,547).
 
 Every stage is a plain dtdata command a user could type (generate, convert, relabel, quality, train, evaluate),
 run one after another on both cores; one store per task is shared by all its rows. A run whose folder holds the
@@ -91,8 +92,10 @@ SEEDS = (0, 1, 2)
 EVAL_SEED = 100_000  # the table's evaluation episodes: env seeds EVAL_SEED .. EVAL_SEED + episodes - 1
 #: return conditioning is checked on other seeds than the ones the best DT was picked on
 CONDITIONING_SEED = 200_000
-#: the training length rule: BUDGET epochs of the row's training steps, within [MIN_STEPS, MAX_STEPS]
-BUDGET, MIN_STEPS, MAX_STEPS = 10.0, 1500, 4000
+#: the training length rule: BUDGET epochs of the row's training steps, within [MIN_STEPS, MAX_STEPS[task]].
+#: Can's bound was 4000 at first, 2.6 of its 10 epochs: DT-3 reached 0/4/68% there (results/can-4000-steps)
+BUDGET, MIN_STEPS = 10.0, 1500
+MAX_STEPS = {"lift": 4000, "can": 16000}
 CHECKPOINT = "checkpoint.pt"
 
 FULL = {"lift": {"ph": 20, "mh": 30, "mg": 150}, "can": {"ph": 20, "mh": 30, "mg": 390}}
@@ -268,17 +271,21 @@ def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episo
     return out
 
 
-def budget_args(args: argparse.Namespace) -> list[str]:
+def budget_args(args: argparse.Namespace, task: str) -> list[str]:
     if args.steps is not None:
         return ["--steps", str(args.steps)]
-    return ["--epochs", f"{args.epochs:g}", "--min-steps", str(args.min_steps), "--max-steps", str(args.max_steps)]
+    cap = args.max_steps if args.max_steps is not None else MAX_STEPS[task]
+    if args.quick:
+        cap //= 4
+    return ["--epochs", f"{args.epochs:g}", "--min-steps", str(args.min_steps), "--max-steps", str(cap)]
 
 
 def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict[str, int]) -> dict[str, Any]:
     work = args.out / task
     start = len(run.timings)
     store = prepare_store(run, task, sizes, work, args.workers)
-    common = [*budget_args(args), "--eval-episodes", str(args.episodes), "--eval-seed", str(args.eval_seed),
+    budget = budget_args(args, task)
+    common = [*budget, "--eval-episodes", str(args.episodes), "--eval-seed", str(args.eval_seed),
               "--workers", str(args.workers), *(["--eval-horizon", str(args.horizon)] if args.horizon else [])]
     optional = (EXTRAS if args.extras else ()) + (RANKINGS if args.rankings else ())
     wanted = [r for r in ROWS + EXTRAS + RANKINGS if r in ROWS + optional or r.key in args.rows]
@@ -294,7 +301,7 @@ def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict
                         args.horizon) if best else []
     seconds = sum(s for _, s in run.timings[start:])
     missing = [r.label for r in wanted if trained[r.key] is None or len(trained[r.key]["seeds"]) < len(args.seeds)]
-    return {"task": task, "sizes": sizes, "rows": table, "ranking": ranking, "best_dt": best and best["key"],
+    return {"task": task, "sizes": sizes, "budget": budget, "rows": table, "ranking": ranking, "best_dt": best and best["key"],
             "conditioning": cond, "seconds": seconds, "unfinished": missing}
 
 
@@ -323,7 +330,8 @@ def main() -> None:
     parser.add_argument("--targets", default=",".join(TARGETS), help="target returns of the conditioning check")
     parser.add_argument("--epochs", type=float, default=BUDGET, help="training length: epochs of the row's data")
     parser.add_argument("--min-steps", type=int, default=MIN_STEPS)
-    parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help=f"the most training steps of any row (default per task: {MAX_STEPS})")
     parser.add_argument("--steps", type=int, default=None, help="a fixed number of gradient steps instead")
     parser.add_argument("--episodes", type=int, default=50, help="seeded evaluation episodes per run")
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
@@ -348,7 +356,7 @@ def main() -> None:
         parser.error(f"unknown rows {sorted(unknown)}; rows are {[r.key for r in ROWS + EXTRAS + RANKINGS]}")
     if args.quick:
         args.seeds, args.episodes = args.seeds[:1], min(args.episodes, 20)
-        args.epochs, args.min_steps, args.max_steps = args.epochs / 4, args.min_steps // 4, args.max_steps // 4
+        args.epochs, args.min_steps = args.epochs / 4, args.min_steps // 4  # and the step cap: budget_args
     if args.tiny:
         args.steps, args.episodes, args.seeds = min(args.steps or 20, 20), min(args.episodes, 2), args.seeds[:2]
         args.horizon = min(args.horizon or 60, 60)  # an untrained policy fails: every episode runs to the horizon
@@ -365,7 +373,7 @@ def main() -> None:
     commit, t0 = run.commit, time.perf_counter()
     results = [reproduce_task(run, t, args, sizes[t]) for t in tasks]
     meta = {"commit": commit, "sitting_seconds": time.perf_counter() - t0,
-            "seconds": sum(s for _, s in run.timings), "cpu_seconds": run.cpu, "budget": budget_args(args), "episodes": args.episodes, "horizon": args.horizon,
+            "seconds": sum(s for _, s in run.timings), "cpu_seconds": run.cpu, "budget": {r["task"]: r["budget"] for r in results}, "episodes": args.episodes, "horizon": args.horizon,
             "eval_seed": args.eval_seed, "seeds": list(args.seeds), "workers": args.workers, "cores": os.cpu_count(),
             "tiny": args.tiny, "quick": args.quick, "timings": run.timings, "conditioning_seed": CONDITIONING_SEED}
     (args.out / "results.json").write_text(json.dumps({"meta": meta, "tasks": results}, indent=1))

@@ -128,7 +128,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
              f"(summed over sittings when resumed; {meta.get('cpu_seconds', 0) / 3600:.1f} CPU-hours)"
              + (" (**--tiny: a check that it runs, not results**)" if meta.get("tiny") else "")
              + (" (**QUICK: one seed, a quarter of the budget: a first look, not the table**)" if meta.get("quick") else ""),
-             f"- each row: `dtdata train STORE {' '.join(meta['budget'])} --seed S` plus the row's options, for "
+             "- each row: `dtdata train STORE BUDGET --seed S` plus the row's options (BUDGET per task, below: "
+             "epochs of the row's own training steps, at batch 64, within a step range), for "
              f"training seeds S = {seeds}; each run evaluated on the same {meta['episodes']} episodes, env seeds "
              f"{first}–{last}"
              + (f" of {meta['horizon']} steps" if meta.get("horizon") else "") + ", used for nothing but this table.",
@@ -150,7 +151,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
         name = task["task"].capitalize()
         lines += [f"## {name}-All", "",
                   f"Generated data: {sizes} demos (`dtdata generate --seed 0`), one store; "
-                  f"{task['seconds'] / 60:.1f} min of command time for this task.", ""]
+                  f"{task['seconds'] / 60:.1f} min of command time for this task. BUDGET: "
+                  f"`{' '.join(task['budget'])}`.", ""]
         picture = figure(task, path.parent / f"RESULTS-{task['task']}.png")
         if picture:
             lines += [f"![{name}-All: success per row]({picture.name})", ""]
