@@ -2,13 +2,15 @@
 
 Each benchmark times dtdata and its reference on the same data, in alternating rounds (benchmarks/timing.py),
 and reports each side's median and minimum: the machines are shared and timings move ±30% from run to run,
-so only the ratios are meant to be compared.
+so only the ratios are meant to be compared. dtdata runs with its compiled-model cache off (MODEL_CACHE_OFF)
+except in the start-up section, which measures that cache.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -188,7 +190,7 @@ def _targets(results: dict[str, Any]) -> str:
 
 
 SECTIONS = ("relabel", "relabel_small", "relabel_large", "convert", "images", "obs", "sampler", "train", "inspect",
-            "inspect_images", "engines", "eval")
+            "inspect_images", "engines", "eval", "startup")
 
 
 def main() -> None:
@@ -227,6 +229,7 @@ def main() -> None:
     # a results.json from before runs were named: its full run is named by the file's time
     results.setdefault("run", run_id if not only else
                        time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(saved.stat().st_mtime)))
+    os.environ.update(MODEL_CACHE_OFF)
     for name, measure in _sections(args).items():
         if only and name not in only:
             continue
@@ -331,9 +334,19 @@ def _sections(args: argparse.Namespace) -> dict[str, Any]:
         size = dict(episodes=2, horizon=10, worker_episodes=2) if tiny else {}
         return bench_eval(work / "eval", repeats=n, **size)
 
+    def startup() -> dict[str, Any]:
+        from benchmarks.bench_startup import bench_startup
+
+        return bench_startup(work / "startup", repeats=n)
+
     return {"relabel": relabel, "relabel_small": relabel_small, "relabel_large": relabel_large, "convert": convert,
             "images": images, "obs": obs, "sampler": sampler, "train": train, "inspect": inspect,
-            "inspect_images": inspect_images, "engines": engines, "eval": eval_}
+            "inspect_images": inspect_images, "engines": engines, "eval": eval_, "startup": startup}
+
+
+#: every section but `startup` runs dtdata with the compiled-model cache off, so that each of its fresh processes
+#: pays the compiles a user's first run pays (the references compile every model); `startup` measures the cache
+MODEL_CACHE_OFF = {"DTDATA_MODEL_CACHE": "0"}
 
 
 def _engines_section(r: dict[str, Any]) -> str:
@@ -481,6 +494,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         from benchmarks.bench_eval import section as eval_section
 
         sections += ["", eval_section(results["eval"])]
+    if "startup" in results:
+        from benchmarks.bench_startup import section as startup_section
+
+        sections += ["", *startup_section(results["startup"])]
     out.write_text("\n".join(sections) + "\n")
 
 

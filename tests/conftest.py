@@ -30,6 +30,17 @@ def pytest_collection_modifyitems(items) -> None:
             item.add_marker(pytest.mark.sim)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def model_cache_folder(tmp_path_factory) -> Path:
+    """Compiled MuJoCo models (dtdata.sim.model_cache) are kept for the session, shared by its workers and by
+    the dtdata processes the tests start, and never in the user's own cache (unless DTDATA_CACHE_DIR names it)."""
+    if "DTDATA_CACHE_DIR" not in os.environ:
+        base = tmp_path_factory.getbasetemp()
+        root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+        os.environ["DTDATA_CACHE_DIR"] = str(root / "dtdata-cache")
+    return Path(os.environ["DTDATA_CACHE_DIR"])
+
+
 def shared(tmp_path_factory, name: str, build: Callable[[Path], Any], encode=None, decode=None) -> Any:
     """build(folder) once per test session, whatever the number of xdist workers; its result (JSON-able after
     `encode`) is handed to every worker (after `decode`). What it builds must only be read by the tests."""

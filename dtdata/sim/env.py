@@ -16,6 +16,7 @@ import functools
 import hashlib
 import json
 import logging
+import re
 from collections import OrderedDict
 from collections.abc import Iterator
 from typing import Any
@@ -24,6 +25,7 @@ import numpy as np
 
 from dtdata.errors import ConfigError, SimulationError
 from dtdata.schemas import TASKS, task_of  # noqa: F401  (the task table is the store's; re-exported here)
+from dtdata.sim.model_cache import compile_model, guard_xml, robosuite_compiles
 from dtdata.sim.models import ModelPatcher
 
 log = logging.getLogger(__name__)
@@ -158,7 +160,9 @@ def make_env(
     """A robosuite env built from robomimic env_args; `overrides` replace env_kwargs entries (seed, horizon...).
 
     With `render`, an offscreen renderer is attached for `render_frame`; camera observations stay off so that
-    env.step does not render every step.
+    env.step does not render every step. Without a seed (in `overrides` or env_kwargs) the env is seeded 0: its
+    first model (object sizes) is then the same on every build, so it comes from the compiled-model cache
+    (dtdata.sim.model_cache) after the first; replay replaces it with each recorded model anyway.
     """
     if env_args.get("type", ROBOSUITE_ENV_TYPE) != ROBOSUITE_ENV_TYPE:
         raise SimulationError(f"not a robosuite env_args (type {env_args.get('type')!r})", field="env_args.type")
@@ -176,8 +180,9 @@ def make_env(
     else:
         kwargs["has_offscreen_renderer"] = False
     kwargs.update(overrides)
+    kwargs.setdefault("seed", 0)
     try:
-        with lean_model_builds():
+        with lean_model_builds(), robosuite_compiles():
             env = robosuite.make(env_name, **kwargs)
     except TypeError as exc:
         raise SimulationError(f"robosuite rejects the env_kwargs ({exc})", field="env_args.env_kwargs") from exc
@@ -303,6 +308,16 @@ def render_frame(env: Any, camera: str = "agentview", size: int = 84) -> np.ndar
     return np.ascontiguousarray(env.sim.render(width=size, height=size, camera_name=camera)[::-1])
 
 
+_CONTENT_TYPE = re.compile(r' content_type="[^"]*"')
+
+
+def model_xml(env: Any) -> str:
+    """The env's model as robosuite records it (`sim.model.get_xml()`), without MuJoCo's content_type attributes:
+    MuJoCo writes a mesh's only when the process decoded that mesh file for this very model (its first compile
+    of it), so without them a recorded XML does not depend on what the process compiled or loaded before."""
+    return _CONTENT_TYPE.sub("", env.sim.model.get_xml())
+
+
 def edit_model_xml(env: Any, xml: str | bytes) -> str:
     """A recorded model_file with its robosuite asset paths rewritten for the local robosuite install."""
     if isinstance(xml, bytes | np.bytes_):
@@ -322,7 +337,6 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
     Without it the env's current model is freed first, so a model that fails to compile leaves the env without
     one until the next load.
     """
-    import mujoco
     from robosuite.utils.binding_utils import MjSim
 
     processed = edit_model_xml(env, xml)
@@ -334,7 +348,7 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
         close(env)  # the env's current model goes before the new one is compiled: one model at the peak
     if model is None:
         try:
-            model = mujoco.MjModel.from_xml_string(processed)
+            model = compile_model(processed)
         except ValueError as exc:
             raise SimulationError(f"MuJoCo cannot compile model_file ({exc})", field="model_file") from exc
         if cache:
@@ -349,6 +363,7 @@ def restore_model(env: Any, xml: str | bytes, *, cache: bool = True) -> None:
     close(env)
     env.deterministic_reset = True
     env.sim = MjSim(copy.copy(model) if cache else model)
+    guard_xml(env.sim, processed)  # its own text, whatever MuJoCo compiles or loads before anyone asks
     env.sim.forward()
     env.initialize_time(env.control_freq)
     env.reset()

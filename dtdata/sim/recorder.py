@@ -87,13 +87,13 @@ class Recorder:
 
     def load_variant(self, spec: EpisodeSpec) -> str:
         """Load the model of `spec`'s variant (built on first use) and return its recorded XML."""
-        from dtdata.sim.env import hard_reset, restore_model
+        from dtdata.sim.env import hard_reset, model_xml, restore_model
 
         key = (spec.seed, spec.source, spec.variant)
         if key not in self._xml:
             self._reseed(spec.seed, SOURCE_CODE[spec.source], spec.variant, 3)
             hard_reset(self.env)  # builds the model from freshly drawn object sizes
-            self._xml[key] = self.env.sim.model.get_xml()
+            self._xml[key] = model_xml(self.env)
             self._loaded = None
         if self._loaded != key:
             # Run on the model compiled from the recorded XML: it differs from the live one in the last

@@ -191,7 +191,7 @@ def _begin(env: Any, ep: EpisodeRollout, obs_mode: str) -> dict[str, np.ndarray]
 
     env.rng.bit_generator.state = np.random.default_rng(ep.seed).bit_generator.state
     E.reset(env)  # with the env's own hard_reset (robosuite's default: the episode's model)
-    ep.model_xml = env.sim.model.get_xml()
+    ep.model_xml = E.model_xml(env)
     start = E.get_state(env)
     E.restore_model(env, ep.model_xml, cache=False)
     E.set_state(env, start)

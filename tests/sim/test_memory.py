@@ -60,12 +60,12 @@ def test_an_env_built_lean_steps_and_records_as_robosuite_builds_it(monkeypatch)
         full = E.make_env(args, seed=1)
     assert lean.robots[0].robot_model.mujoco_model is None
     assert full.robots[0].robot_model.mujoco_model is not None  # robosuite's own build compiles it
-    assert lean.sim.model.get_xml() == full.sim.model.get_xml()
+    assert E.model_xml(lean) == E.model_xml(full)
     with E.lean_model_builds():
         lean.reset()  # a hard reset rebuilds the model: lean again
     full.reset()
     assert lean.robots[0].robot_model.mujoco_model is None
-    assert lean.sim.model.get_xml() == full.sim.model.get_xml()
+    assert E.model_xml(lean) == E.model_xml(full)
     np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
     _assert_same_steps(lean, full, 10)
     np.testing.assert_array_equal(E.get_state(lean), E.get_state(full))
