@@ -113,7 +113,7 @@ def profile_relabel(store_path: Path, workdir: Path) -> str:
     return s.getvalue()
 
 
-def replay_loop(hdf5: Path, repeats: int = 3) -> dict[str, Any]:
+def replay_loop(hdf5: Path, repeats: int = 3, task: str = "lift", limit: int | None = None) -> dict[str, Any]:
     """The replay loop alone, in this process, on one core: every episode of the raw file through one warm
     Replayer (model loads, per-state signals and fidelity, the final step), with the fast path and through
     robosuite's own reward and success, alternating. States per second of each, and their ratio."""
@@ -127,9 +127,9 @@ def replay_loop(hdf5: Path, repeats: int = 3) -> dict[str, Any]:
         eps = [EpisodeInput(i, g.attrs["model_file"], g["states"][()], g["actions"][()],
                             {k: g["obs"][k][()] for k in FIDELITY_KEYS if "obs" in g and k in g["obs"]},
                             g["rewards"][()] if "rewards" in g else None)
-               for i, g in enumerate(f["data"][n] for n in sorted(f["data"], key=lambda n: int(n.split("_")[1])))]
+               for i, g in enumerate(f["data"][n] for n in sorted(f["data"], key=lambda n: int(n.split("_")[1]))[:limit])]
     signals = frozenset({"success", "dense"})
-    reps = {fast: Replayer(env_args, "lift", signals, fast=fast) for fast in (True, False)}
+    reps = {fast: Replayer(env_args, task, signals, fast=fast) for fast in (True, False)}
     for rep in reps.values():
         rep.replay(eps[0])  # warm: the first full model load
 
@@ -147,7 +147,21 @@ def replay_loop(hdf5: Path, repeats: int = 3) -> dict[str, Any]:
     return {"states": states, **t, "fast_vs_robosuite": r["median"], "fast_vs_robosuite_of_best": r["min"]}
 
 
-def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3, full: bool = True) -> dict[str, Any]:
+def can_replay_loop(workdir: Path, mg: int, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
+    """`replay_loop` on a generated Can MG file of `mg` demos (kept in workdir between runs)."""
+    from dtdata.pipelines.generate import GenerateConfig
+    from dtdata.pipelines.generate import run as generate
+
+    data = workdir / "can-data"
+    path = data / "can_mg.hdf5"
+    if _demos(path, seed) != mg:
+        generate(GenerateConfig(out_dir=data, task="can", ph=0, mh=0, mg=mg, seed=seed, workers=2))
+        (data / "bench.json").write_text(json.dumps({"seed": seed, "mg": mg}))
+    return replay_loop(path, repeats, task="can")
+
+
+def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3, full: bool = True,
+                  can_mg: int = 30) -> dict[str, Any]:
     """Generate an MG file, convert it, then time the reference and robomimic's script and dtdata (1 and 2
     workers) on it, `repeats` rounds alternating the four; each side's min and median. Without `full`, only
     robomimic's script and dtdata's two runs (no reference, replay loop or profile)."""
@@ -208,6 +222,7 @@ def bench_relabel(workdir: Path, mg: int = 120, seed: int = 0, repeats: int = 3,
         "scaling_2_vs_1": scaling["median"],
         "scaling_2_vs_1_of_best": scaling["min"],
         "replay_loop": replay_loop(files["mg"], repeats),
+        "replay_loop_can": can_replay_loop(workdir, can_mg, seed, repeats) if can_mg > 0 else None,
         "profile": profile_relabel(store, workdir),
     }
 

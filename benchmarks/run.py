@@ -57,6 +57,7 @@ def _relabel_section(r: dict[str, Any]) -> str:
         f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         "",
         *_replay_loop_lines(r.get("replay_loop")),
+        *_replay_loop_lines(r.get("replay_loop_can"), "Can (generated MG)"),
         "Where dtdata's single-worker time goes (cProfile, top functions by own time):",
         "",
         "```",
@@ -114,11 +115,11 @@ def _relabel_large_section(r: dict[str, Any]) -> list[str]:
     ]
 
 
-def _replay_loop_lines(loop: dict[str, Any] | None) -> list[str]:
+def _replay_loop_lines(loop: dict[str, Any] | None, task: str = "Lift") -> list[str]:
     if not loop:
         return []
     fast, slow = loop["fast"], loop["robosuite"]
-    return [f"The replay loop alone (one warm Replayer in one process, one core, every episode: model loads, "
+    return [f"{task}: the replay loop alone (one warm Replayer in one process, one core, every episode: model loads, "
             f"per-state signals and fidelity, final step; {loop['states']} states): "
             f"{fast['states_per_s']:,.0f} states/s ({fast['states_per_s_best']:,.0f} best) with the fast path, "
             f"{slow['states_per_s']:,.0f} through robosuite's reward and success: "
@@ -158,11 +159,11 @@ def _targets(results: dict[str, Any]) -> str:
         else:
             lines.append(f"| {name} | {ratio:.2f}x | {best:.2f}x | {target:g}x | "
                          f"{'met' if ratio >= target else 'missed'} |")
-    loop = relabel.get("replay_loop")
-    if loop:
-        rate = loop["fast"]["states_per_s"]
-        lines.append(f"| relabel replay loop, states/s on one core | {rate:,.0f} | {loop['fast']['states_per_s_best']:,.0f} "
-                     f"| 8,000 | {'met' if rate >= 8000 else 'missed'} |")
+    for task, loop in (("Lift", relabel.get("replay_loop")), ("Can", relabel.get("replay_loop_can"))):
+        if loop:
+            rate = loop["fast"]["states_per_s"]
+            lines.append(f"| relabel replay loop, {task}, states/s on one core | {rate:,.0f} | "
+                         f"{loop['fast']['states_per_s_best']:,.0f} | 20,000 | {'met' if rate >= 20000 else 'missed'} |")
     if "obs" in results:
         low, image = results["obs"]["low_dim"], results["obs"]["image"]
         for name, w, key, target in (
@@ -255,7 +256,7 @@ def _sections(args: argparse.Namespace) -> dict[str, Any]:
     def relabel() -> dict[str, Any]:
         from benchmarks.bench_relabel import bench_relabel
 
-        return bench_relabel(work / "relabel", mg=3 if tiny else args.mg, repeats=n)
+        return bench_relabel(work / "relabel", mg=3 if tiny else args.mg, repeats=n, can_mg=2 if tiny else 30)
 
     def relabel_small() -> dict[str, Any] | None:
         from benchmarks.bench_relabel import bench_relabel

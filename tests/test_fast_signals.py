@@ -92,9 +92,12 @@ def test_replay_with_fast_path_equals_robosuite_path(kind, generated, processed,
             assert a.fidelity.obs_mode != "diverged"
 
 
-def test_task_without_fast_path_reads_robosuite(replayers):
-    assert FS.build(replayers[True].env, "PickPlaceCan") is None
-    assert "Lift" in FS.FAST_SIGNALS
+def test_task_without_fast_path_reads_robosuite(generated, replayers):
+    _, eps = _episodes(generated["ph"])
+    for rep in replayers.values():
+        rep.load_model(eps[0].model_xml)
+    assert FS.build(replayers[True].env, "NutAssemblySquare") is None
+    assert {"Lift", "PickPlaceCan"} <= FS.FAST_SIGNALS.keys()
     assert replayers[True]._fast is not None and replayers[False]._fast is None
 
 
@@ -123,3 +126,53 @@ def test_lift_fast_observations_equal_robosuite_on_every_state(kind, generated, 
                     assert np.array_equal(got[mode][key], want[mode][key]), (kind, ep.episode, mode, key)
             checked += 1
     assert checked == sum(len(ep.states) for ep in eps) > 0
+
+
+@pytest.fixture(scope="module")
+def can_replayers(can_generated):
+    env_args, _ = _episodes(can_generated["files"]["ph"])
+    signals = frozenset({"success", "dense"})
+    return {fast: Replayer(env_args, "can", signals, fast=fast) for fast in (True, False)}
+
+
+@pytest.mark.parametrize("kind", ["ph", "mg"])
+def test_can_fast_signals_equal_robosuite_on_every_state(kind, can_generated, can_replayers):
+    """PickPlaceCan's success and shaped reward (all four objects, staged reach / grasp / lift / hover) from
+    cached ids after kinematics and collision only, against robosuite's on a fully forwarded state."""
+    _, eps = _episodes(can_generated["files"][kind])
+    rep = can_replayers[False]
+    env = rep.env
+    checked, stages = 0, {"success": 0, "grasp": 0, "lift": 0}
+    for ep in eps:
+        rep.load_model(ep.model_xml)
+        fast = FS.build(env, "PickPlaceCan")
+        assert fast is not None and fast.observe is None
+        for state in ep.states:
+            FS.light_forward(env, state)
+            got = fast(True)
+            E.set_state(env, state)
+            shaping = env.reward_shaping
+            env.reward_shaping = True
+            want = (bool(env._check_success()), float(env.reward(None)))
+            staged = env.staged_rewards()
+            env.reward_shaping = shaping
+            assert got == want, (kind, ep.episode, checked)
+            assert fast(False) == (want[0], None) and fast.success() == want[0]
+            stages["success"] += want[0]
+            stages["grasp"] += staged[1] > 0
+            stages["lift"] += staged[2] > 0
+            checked += 1
+    assert checked == sum(len(ep.states) for ep in eps) > 0
+    if kind == "ph":  # the scripted expert grasps, lifts and places: every branch of the staged reward ran
+        assert all(n > 0 for n in stages.values()), stages
+
+
+def test_can_replay_with_fast_path_equals_robosuite_path(can_generated, can_replayers):
+    _, eps = _episodes(can_generated["files"]["mg"])
+    for ep in eps:
+        a, b = can_replayers[True].replay(ep), can_replayers[False].replay(ep)
+        assert can_replayers[True]._fast is not None and can_replayers[False]._fast is None
+        assert a.signals.keys() == b.signals.keys() == {"success", "dense"}
+        for name in a.signals:
+            assert np.array_equal(a.signals[name], b.signals[name]), (ep.episode, name)
+        assert a.fidelity == b.fidelity, ep.episode

@@ -136,8 +136,10 @@ class Replayer:
             E.prime_observations(self.env)  # robomimic's first read sees the cache a model load leaves
             plan = E.fidelity_plan(self.env)
         observe = getattr(self._fast, "observe", None)  # the fast path's own, where it reads them as robosuite
-        # kinematics and contacts are all that the fast path reads; robosuite's observables get a full forward
-        light = self._fast is not None and (not check or observe is not None)
+        # kinematics and contacts are all that the fast path reads; robosuite's observables get a full forward,
+        # unless the task's fidelity observables read only poses (FS.PickPlaceSignals.kinematic_observables)
+        light = self._fast is not None and (not check or observe is not None
+                                            or getattr(self._fast, "kinematic_observables", False))
         for k in range(n):
             if light:
                 FS.light_forward(self.env, ep.states[k])
