@@ -139,12 +139,33 @@ def replay_loop(hdf5: Path, repeats: int = 3, task: str = "lift", limit: int | N
             rep.replay(ep)
         return time.perf_counter() - t0
 
-    t = alternate({"fast": lambda: side(reps[True]), "robosuite": lambda: side(reps[False])}, repeats)
+    def floor(final: bool) -> float:
+        """MuJoCo's own work on the same states: per episode the same model load, per state only set-state,
+        mj_kinematics and mj_collision (what the fast signals read), and with `final` the episode's one real
+        step (robosuite's controller over its substeps) that replay takes for the unstored final state."""
+        from dtdata.sim import env as E
+        from dtdata.sim import fast_signals as FS
+
+        rep = reps[True]
+        t0 = time.perf_counter()
+        for ep in eps:
+            rep.load_model(ep.model_xml)
+            for state in ep.states:
+                FS.light_forward(rep.env, state)
+            if final:
+                E.step_to_next_state(rep.env, ep.states[-1], ep.actions[-1], initial_state=ep.states[0],
+                                     previous_actions=ep.actions[:-1])
+        return time.perf_counter() - t0
+
+    t = alternate({"fast": lambda: side(reps[True]), "robosuite": lambda: side(reps[False]),
+                   "floor": lambda: floor(False), "floor_final": lambda: floor(True)}, repeats)
     states = sum(len(ep.states) for ep in eps)
     for v in t.values():
         v["states_per_s"], v["states_per_s_best"] = states / v["median"], states / v["min"]
     r = ratio(t["robosuite"], t["fast"])
-    return {"states": states, **t, "fast_vs_robosuite": r["median"], "fast_vs_robosuite_of_best": r["min"]}
+    return {"states": states, "episodes": len(eps), **t, "fast_vs_robosuite": r["median"],
+            "fast_vs_robosuite_of_best": r["min"], "fast_vs_floor": t["floor"]["median"] / t["fast"]["median"],
+            "fast_vs_floor_final": t["floor_final"]["median"] / t["fast"]["median"]}
 
 
 def can_replay_loop(workdir: Path, mg: int, seed: int = 0, repeats: int = 3) -> dict[str, Any]:

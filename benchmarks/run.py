@@ -123,7 +123,12 @@ def _replay_loop_lines(loop: dict[str, Any] | None, task: str = "Lift") -> list[
             f"per-state signals and fidelity, final step; {loop['states']} states): "
             f"{fast['states_per_s']:,.0f} states/s ({fast['states_per_s_best']:,.0f} best) with the fast path, "
             f"{slow['states_per_s']:,.0f} through robosuite's reward and success: "
-            f"{loop['fast_vs_robosuite']:.2f}x ({loop['fast_vs_robosuite_of_best']:.2f}x).", ""]
+            f"{loop['fast_vs_robosuite']:.2f}x ({loop['fast_vs_robosuite_of_best']:.2f}x)."
+            + (f" MuJoCo's floor on the same states (same model loads, then per state only set-state, mj_kinematics "
+               f"and mj_collision): {loop['floor']['states_per_s']:,.0f} states/s; with each episode's one real "
+               f"step (robosuite's controller over its substeps) {loop['floor_final']['states_per_s']:,.0f}: "
+               f"the loop runs at {loop['fast_vs_floor']:.2f}x the first and {loop['fast_vs_floor_final']:.2f}x the "
+               "second." if "floor" in loop else ""), ""]
 
 
 def _targets(results: dict[str, Any]) -> str:

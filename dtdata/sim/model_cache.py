@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 ENV_OFF, ENV_DIR, ENV_LIMIT = "DTDATA_MODEL_CACHE", "DTDATA_CACHE_DIR", "DTDATA_MODEL_CACHE_MB"
 DEFAULT_LIMIT_MB = 2048
 _SUFFIX = ".mjb"
+_FORMAT = "dtdata-mjb-1"  # in every key: files of another layout are never read (they age out of the cache)
 _STALE_TEMP_S = 3600.0  # a temporary file this old was left by a killed writer
 _FILE_ATTR = re.compile(r'\bfile="([^"]*)"')
 _OFF = {"0", "off", "false", "no"}
@@ -95,7 +96,7 @@ def model_key(xml: str) -> str | None:
     import mujoco
 
     h = hashlib.sha256()
-    h.update(f"mujoco {mujoco.__version__} {mujoco.mj_versionString()}\0".encode())
+    h.update(f"{_FORMAT} mujoco {mujoco.__version__} {mujoco.mj_versionString()}\0".encode())
     h.update(xml.encode())
     for name in sorted(set(_FILE_ATTR.findall(xml))):
         if not os.path.isabs(name):
