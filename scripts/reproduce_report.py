@@ -117,6 +117,13 @@ def figure(task: dict[str, Any], path: Path) -> Path | None:
     return path
 
 
+#: what a task's table was run with before, kept beside it (results/) and named under its table
+EARLIER = {"can": ("Can's first runs were capped at 4000 gradient steps, 2.6 of their 10 epochs (Can-All has 99,498 "
+                   "steps): naive BC reached 4 / 6 / 4% over its 3 seeds, DT-3 0 / 4 / 68%, DT-3 with the previous "
+                   "action 0% (seed 0), on the same evaluation episodes. Their records are in "
+                   "results/can-4000-steps; the cap is now 16,000, so every Can row trains its 10 epochs.")}
+
+
 def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path) -> None:
     seeds = ", ".join(map(str, meta["seeds"]))
     first, last = meta["eval_seed"], meta["eval_seed"] + meta["episodes"] - 1
@@ -159,6 +166,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
         lines += [*_rows_table(task["rows"]), ""]
         if task.get("unfinished"):
             lines += ["Not finished yet (rows without all their seeds): " + "; ".join(task["unfinished"]) + ".", ""]
+        if task["task"] in EARLIER and not (meta.get("tiny") or meta.get("quick")):
+            lines += [EARLIER[task["task"]], ""]
         if task["conditioning"]:
             lines += [f"### Return conditioning ({task['best_dt']}, the best DT above, its seed-{meta['seeds'][0]} run; "
                       f"episodes from seed {meta['conditioning_seed']}, not those it was picked on)", "",
