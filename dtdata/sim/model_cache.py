@@ -171,14 +171,19 @@ def _load(path: Path) -> Any:
         private = path
         if not path.is_file():
             return None
+    said: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(said.append)  # MuJoCo's own would print and write MUJOCO_LOG.TXT in the cwd
     try:
         return mujoco.MjModel.from_binary_path(str(private))
     except Exception as exc:  # torn by a disk error, or not MuJoCo's: compile it again and replace it
-        log.warning("compiled-model cache: %s does not load (%s); compiling the model again", path, exc)
+        why = "; ".join([*(w.strip() for w in said), str(exc)])
+        log.warning("compiled-model cache: %s does not load (%s); compiling the model again", path, why)
         with contextlib.suppress(OSError):
             path.unlink()
         return None
     finally:
+        mujoco.set_mju_user_warning(previous)
         if private != path:
             with contextlib.suppress(OSError):
                 os.unlink(private)

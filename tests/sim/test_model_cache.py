@@ -102,7 +102,8 @@ def test_off_by_environment_variable(cache, mesh, monkeypatch):
     assert (C.stats.hits, C.stats.writes, C.stats.uncached) == (0, 0, 4)
 
 
-def test_a_torn_file_is_replaced(cache, mesh, caplog):
+def test_a_torn_file_is_replaced(cache, mesh, caplog, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     xml = _xml(mesh)
     C.compile_model(xml)
     (path,) = cache.glob("*.mjb")
@@ -110,7 +111,8 @@ def test_a_torn_file_is_replaced(cache, mesh, caplog):
     path.write_bytes(whole[: len(whole) // 2])  # as a disk error, or a crash mid-write were it not renamed, leaves it
     with caplog.at_level(logging.WARNING, logger="dtdata.sim.model_cache"):
         model = C.compile_model(xml)
-    assert "does not load" in caplog.text and path.name in caplog.text
+    assert "does not load" in caplog.text and path.name in caplog.text and "Truncated model file" in caplog.text
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()  # MuJoCo's warning went to the log, not into the cwd
     assert C.stats.writes == 2 and path.read_bytes() == whole
     assert _roll(model).tobytes() == _roll(mujoco.MjModel.from_xml_string(xml)).tobytes()
 
