@@ -146,7 +146,7 @@ def test_can_fast_signals_equal_robosuite_on_every_state(kind, can_generated, ca
     for ep in eps:
         rep.load_model(ep.model_xml)
         fast = FS.build(env, "PickPlaceCan")
-        assert fast is not None and fast.observe is None
+        assert fast is not None and fast.observe is not None
         for state in ep.states:
             FS.light_forward(env, state)
             got = fast(True)
@@ -176,3 +176,38 @@ def test_can_replay_with_fast_path_equals_robosuite_path(can_generated, can_repl
         for name in a.signals:
             assert np.array_equal(a.signals[name], b.signals[name]), (ep.episode, name)
         assert a.fidelity == b.fidelity, ep.episode
+
+
+@pytest.mark.parametrize("kind", ["ph", "mg"])
+def test_can_fast_observations_equal_robosuite_on_every_state(kind, can_generated, can_replayers):
+    """Both semantics, robomimic's single pass (the object-to-eef values read the can pose the observation
+    cache holds from the state before) and fresh, and the cache each leaves behind, bit for bit."""
+    _, eps = _episodes(can_generated["files"][kind])
+    rep = can_replayers[False]
+    env = rep.env
+    checked = stale = 0
+    for ep in eps:
+        rep.load_model(ep.model_xml)
+        fast = FS.build(env, "PickPlaceCan")
+        assert fast.observe is not None
+        E.prime_observations(env)
+        for state in ep.states:
+            before = E.observation_cache(env)
+            FS.light_forward(env, state)
+            got = fast.observe()
+            after_fast = E.observation_cache(env)
+            E.restore_observation_cache(env, before)
+            E.set_state(env, state)
+            want = E.observe_fidelity(env)
+            assert after_fast.keys() == env._obs_cache.keys()
+            for key, value in env._obs_cache.items():
+                assert np.array_equal(after_fast[key], value), (kind, ep.episode, checked, key)
+            for mode in want:
+                assert got[mode].keys() == want[mode].keys() == set(FIDELITY_KEYS)
+                for key in want[mode]:
+                    assert got[mode][key].dtype == want[mode][key].dtype
+                    assert np.array_equal(got[mode][key], want[mode][key]), (kind, ep.episode, mode, key)
+            stale += not np.array_equal(want["robomimic"]["object"], want["fresh"]["object"])
+            checked += 1
+    assert checked == sum(len(ep.states) for ep in eps) > 0
+    assert stale > 0  # the two semantics differ on these states: both were checked

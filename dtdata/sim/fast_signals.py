@@ -113,9 +113,11 @@ class LiftSignals:
 class PickPlaceSignals:
     """PickPlace's `_check_success()` and `reward()` with reward shaping on (robosuite 1.5,
     manipulation/pick_place.py), over every object of `env.objects` as robosuite counts them (PickPlaceCan keeps
-    all four in its model: the three it does not use sit outside the bins). No fast observations: Can's object
-    observables go through robosuite (`observe` is None), but what they read (body and site poses) is all
-    kinematics, so replay still needs only `light_forward` (`kinematic_observables`)."""
+    all four in its model: the three it does not use sit outside the bins). Its fidelity observations
+    (`observe`) are robosuite's sensors computed in their order on the observation cache, as
+    sim.env.observe_fidelity runs them, where that stands (one arm, one object in use, robosuite's sensors
+    unchanged); otherwise robosuite's own, which read only poses too: replay needs `light_forward` either way
+    (`kinematic_observables`)."""
 
     kinematic_observables = True
 
@@ -135,7 +137,7 @@ class PickPlaceSignals:
             site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, g.important_sites["grip_site"])
             pads = [_geom_ids(model, g.important_geoms[k]) for k in ("left_fingerpad", "right_fingerpad")]
             self.grippers.append((site, pads))
-        self.observe = None
+        self.observe = self._observe if self._observes_as_robosuite(env) else None
         self._active: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, frozenset[int]]] = {}
 
     def _active_set(self, active: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, frozenset[int]]:
@@ -146,6 +148,73 @@ class PickPlaceSignals:
                 np.array([self.target_ids[i] for i in active], dtype=np.intp),
                 frozenset().union(*(self.object_geoms[i] for i in active)))
         return found
+
+    def _observes_as_robosuite(self, env: Any) -> bool:
+        """Whether `_observe` stands for sim.env.observe_fidelity on this env: one arm, single-object mode 2,
+        the eef sensors and PickPlace's object sensors (the gripper's world pose, then per object its position
+        and quaternion relative to the eef, its position and quaternion) in that order, plain (no corrupter,
+        filter or delay), only the used object's enabled and active."""
+        import mujoco
+        from robosuite.utils.observables import NO_CORRUPTION, NO_DELAY, NO_FILTER, Observable
+
+        obs = env._observables
+        robot = env.robots[0]
+        pf = robot.robot_model.naming_prefix
+        if len(robot.arms) != 1 or env.single_object_mode != 2:
+            return False
+        keys = (f"to_{pf}eef_pos", f"to_{pf}eef_quat", "pos", "quat")
+        names = ["world_pose_in_gripper"] + [f"{o.name}_{k}" for o in env.objects for k in keys]
+        mine = names[0:1] + [f"{env.objects[env.object_id].name}_{k}" for k in keys]
+        objects = [n for n, o in obs.items() if o.modality == "object"]
+        eef = [n for n in obs if n in (f"{pf}eef_pos", f"{pf}eef_quat")]
+        if objects != names or eef != [f"{pf}eef_pos", f"{pf}eef_quat"]:
+            return False
+        plain = all(type(obs[n]) is Observable and obs[n]._corrupter is NO_CORRUPTION and obs[n]._filter is NO_FILTER
+                    and obs[n]._delayer is NO_DELAY for n in eef + mine)
+        enabled = [n for n in objects if obs[n].is_enabled()]
+        active = [n for n in objects if obs[n].is_enabled() and obs[n].is_active()]
+        if not (plain and enabled == mine and active == mine[1:] and all(obs[n].is_enabled() for n in eef)):
+            return False
+        model = env.sim.model._model
+        arm = robot.arms[0]
+        self._eef_site = robot.eef_site_id[arm]
+        self._eef_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name[arm])
+        self._obj_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, env.objects[env.object_id].root_body)
+        self._names = (*eef, *mine)
+        return self._eef_body >= 0 and self._obj_body >= 0
+
+    def _observe(self) -> dict[str, dict[str, np.ndarray]]:
+        """observe_fidelity's values: robosuite's eef and object sensors run in robosuite's order on the env's
+        observation cache (robomimic: one pass, so the object-to-eef values read the object pose the cache
+        holds from the state before; fresh: the object sensors once more), leaving the cache as they do."""
+        import robosuite.utils.transform_utils as T
+
+        data, cache = self.data, self.env._obs_cache
+        eef_pos, eef_quat, world, to_pos, to_quat, pos, quat = self._names
+
+        def put(name: str, value: Any) -> np.ndarray:  # what Observable.update keeps and caches
+            value = np.array(value)
+            value = value[0] if len(value.shape) == 1 and value.shape[0] == 1 else value
+            cache[name] = np.array(value)
+            return value
+
+        eef = put(eef_pos, np.array(data.site_xpos[self._eef_site]))
+        put(eef_quat, T.convert_quat(data.xquat[self._eef_body], to="xyzw"))
+        out = {}
+        for mode in ("robomimic", "fresh"):
+            put(world, T.pose_inv(T.pose2mat((cache[eef_pos], cache[eef_quat])))
+                if eef_pos in cache and eef_quat in cache else np.eye(4))
+            if any(n not in cache for n in (pos, quat, world)):
+                rel_pos = np.zeros(3)
+            else:
+                rel_pose = T.pose_in_A_to_pose_in_B(T.pose2mat((cache[pos], cache[quat])), cache[world])
+                rel_pos, cache[to_quat] = T.mat2pose(rel_pose)
+            parts = [put(to_pos, rel_pos), put(to_quat, cache[to_quat] if to_quat in cache else np.zeros(4)),
+                     put(pos, np.array(data.xpos[self._obj_body])),
+                     put(quat, T.convert_quat(data.xquat[self._obj_body], to="xyzw"))]
+            out[mode] = {"robot0_eef_pos": np.array(eef),
+                         "object": np.concatenate([np.atleast_1d(np.array(v)) for v in parts])}
+        return out
 
     def _not_in_bin(self, obj_pos: np.ndarray, bin_id: int) -> bool:
         env = self.env
