@@ -169,6 +169,10 @@ def _targets(results: dict[str, Any]) -> str:
             rate = loop["fast"]["states_per_s"]
             lines.append(f"| relabel replay loop, {task}, states/s on one core | {rate:,.0f} | "
                          f"{loop['fast']['states_per_s_best']:,.0f} | 20,000 | {'met' if rate >= 20000 else 'missed'} |")
+    if "scale" in results:
+        total = results["scale"]["total_2"]
+        lines.append(f"| relabel at robomimic's scale (Lift + Can, {results['scale']['episodes']:,} episodes), 2 workers, "
+                     f"seconds | {total:,.0f} s | | 60 s | {'met' if total <= 60 else 'missed'} |")
     if "obs" in results:
         low, image = results["obs"]["low_dim"], results["obs"]["image"]
         for name, w, key, target in (
@@ -196,7 +200,7 @@ def _targets(results: dict[str, Any]) -> str:
 
 
 SECTIONS = ("relabel", "relabel_small", "relabel_large", "convert", "images", "obs", "sampler", "train", "inspect",
-            "inspect_images", "engines", "eval", "startup")
+            "inspect_images", "engines", "eval", "startup", "scale")
 
 
 def main() -> None:
@@ -345,9 +349,15 @@ def _sections(args: argparse.Namespace) -> dict[str, Any]:
 
         return bench_startup(work / "startup", repeats=n)
 
+    def scale() -> dict[str, Any]:
+        from benchmarks.bench_scale import bench_scale
+
+        tiny_base = {"lift": {"ph": 1, "mh": 0, "mg": 2}, "can": {"ph": 1, "mh": 0, "mg": 1}}
+        return bench_scale(work / "scale", repeats=1, **(dict(scale=2, base=tiny_base) if tiny else {}))
+
     return {"relabel": relabel, "relabel_small": relabel_small, "relabel_large": relabel_large, "convert": convert,
             "images": images, "obs": obs, "sampler": sampler, "train": train, "inspect": inspect,
-            "inspect_images": inspect_images, "engines": engines, "eval": eval_, "startup": startup}
+            "inspect_images": inspect_images, "engines": engines, "eval": eval_, "startup": startup, "scale": scale}
 
 
 #: every section but `startup` runs dtdata with the compiled-model cache off, so that each of its fresh processes
@@ -504,6 +514,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         from benchmarks.bench_startup import section as startup_section
 
         sections += ["", *startup_section(results["startup"])]
+    if "scale" in results:
+        from benchmarks.bench_scale import section as scale_section
+
+        sections += ["", *scale_section(results["scale"])]
     out.write_text("\n".join(sections) + "\n")
 
 
