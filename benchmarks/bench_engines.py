@@ -101,11 +101,12 @@ def episode_costs(store: Path, workdir: Path) -> dict[str, Any]:
         timed.append((len(args[-1][1].states), time.perf_counter() - t0))  # args[-1]: (env_args, episode)
         return out
 
-    def prewarm(*args: Any) -> None:  # relabel builds each env before its map (local engine): timed apart
+    def prewarm(*args: Any) -> Any:  # relabel builds each env before its map (local engine): timed apart
         before, t0 = workers.count("replay"), time.perf_counter()
-        real_prewarm(*args)
+        replayer = real_prewarm(*args)
         if workers.count("replay") > before:
             builds.append(time.perf_counter() - t0)
+        return replayer
 
     replay.replay_in_worker, replay.prewarm = timing, prewarm
     workers.release("replay")  # the env is built in this run, as in a fresh process
