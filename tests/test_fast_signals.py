@@ -41,6 +41,16 @@ def _episodes(path: Path) -> tuple[dict, list[EpisodeInput]]:
     return env_args, eps
 
 
+def _assert_same_observations(got: dict, want: dict, where: tuple) -> None:
+    """A fast path's observations against observe_fidelity's: both modes, every fidelity key, dtype and bits."""
+    assert got.keys() == want.keys() == set(E.OBS_MODES)
+    for mode in want:
+        assert got[mode].keys() == want[mode].keys() == set(FIDELITY_KEYS)
+        for key in want[mode]:
+            assert got[mode][key].dtype == want[mode][key].dtype
+            assert np.array_equal(got[mode][key], want[mode][key]), (*where, mode, key)
+
+
 @pytest.fixture(scope="module")
 def replayers(generated):
     env_args, _ = _episodes(generated["mg"])
@@ -118,12 +128,7 @@ def test_lift_fast_observations_equal_robosuite_on_every_state(kind, generated, 
             got = fast.observe()
             E.set_state(env, state)
             want = E.observe_fidelity(env)
-            assert got.keys() == want.keys() == set(E.OBS_MODES)
-            for mode in want:
-                assert got[mode].keys() == want[mode].keys() == set(FIDELITY_KEYS)
-                for key in want[mode]:
-                    assert got[mode][key].dtype == want[mode][key].dtype
-                    assert np.array_equal(got[mode][key], want[mode][key]), (kind, ep.episode, mode, key)
+            _assert_same_observations(got, want, (kind, ep.episode))
             checked += 1
     assert checked == sum(len(ep.states) for ep in eps) > 0
 
@@ -202,11 +207,7 @@ def test_can_fast_observations_equal_robosuite_on_every_state(kind, can_generate
             assert after_fast.keys() == env._obs_cache.keys()
             for key, value in env._obs_cache.items():
                 assert np.array_equal(after_fast[key], value), (kind, ep.episode, checked, key)
-            for mode in want:
-                assert got[mode].keys() == want[mode].keys() == set(FIDELITY_KEYS)
-                for key in want[mode]:
-                    assert got[mode][key].dtype == want[mode][key].dtype
-                    assert np.array_equal(got[mode][key], want[mode][key]), (kind, ep.episode, mode, key)
+            _assert_same_observations(got, want, (kind, ep.episode))
             stale += not np.array_equal(want["robomimic"]["object"], want["fresh"]["object"])
             checked += 1
     assert checked == sum(len(ep.states) for ep in eps) > 0

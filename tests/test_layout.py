@@ -24,7 +24,7 @@ ALLOWED: dict[str, set[str]] = {
     "io": {"schemas", "errors", "progress", "stats", "dtdata"},
     "learn": {"schemas", "errors", "io"},
     "quality": {"schemas", "errors", "io", "learn"},
-    "sim": {"schemas", "errors", "rewards", "stats", "learn", "dtdata"},
+    "sim": {"schemas", "errors", "rewards", "stats", "learn", "io", "dtdata"},
     "runner": {"schemas", "errors", "progress", "io", "sim", "engines"},
     "viz": {"schemas", "errors", "progress", "io", "sim"},
     "dataset": {"schemas", "errors", "io", "quality", "learn"},

@@ -30,6 +30,17 @@ def _grippers(env: Any) -> list[Any]:
     return list(gripper.values()) if isinstance(gripper, dict) else [gripper]
 
 
+def _gripper_ids(env: Any, model: Any) -> list[tuple[int, list[frozenset[int]]]]:
+    """Per gripper, its grip site's id and the geom ids of its two finger pads (robosuite's grasp check)."""
+    import mujoco
+
+    out = []
+    for g in _grippers(env):
+        site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, g.important_sites["grip_site"])
+        out.append((site, [_geom_ids(model, g.important_geoms[k]) for k in ("left_fingerpad", "right_fingerpad")]))
+    return out
+
+
 def _contacts(data: Any) -> list[tuple[int, int]]:
     n = int(data.ncon)
     return list(zip(data.contact.geom1[:n].tolist(), data.contact.geom2[:n].tolist(), strict=True)) if n else []
@@ -52,11 +63,7 @@ class LiftSignals:
         self.cube = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, env.cube.root_body)
         self.table_height = env.model.mujoco_arena.table_offset[2]
         cube_geoms = _geom_ids(model, env.cube.contact_geoms)
-        self.grippers = []
-        for g in _grippers(env):
-            site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, g.important_sites["grip_site"])
-            pads = [_geom_ids(model, g.important_geoms[k]) for k in ("left_fingerpad", "right_fingerpad")]
-            self.grippers.append((site, pads))
+        self.grippers = _gripper_ids(env, model)
         self.cube_geoms = cube_geoms
         self.observe = self._observe if self._observes_as_robosuite(env) else None
 
@@ -132,11 +139,7 @@ class PickPlaceSignals:
         self.target_ids = [env.object_to_id[o.name.lower()] for o in env.objects]
         robot = env.robots[0]
         self.eef_sites = [robot.eef_site_id[arm] for arm in robot.arms]
-        self.grippers = []
-        for g in _grippers(env):
-            site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, g.important_sites["grip_site"])
-            pads = [_geom_ids(model, g.important_geoms[k]) for k in ("left_fingerpad", "right_fingerpad")]
-            self.grippers.append((site, pads))
+        self.grippers = _gripper_ids(env, model)
         self.observe = self._observe if self._observes_as_robosuite(env) else None
         self._active: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, frozenset[int]]] = {}
 
@@ -241,7 +244,10 @@ class PickPlaceSignals:
         return in_bins
 
     def success(self) -> bool:
-        in_bins = self._in_bins()
+        return self._success(self._in_bins())
+
+    def _success(self, in_bins: np.ndarray) -> bool:
+        """_check_success's answer: one object in its bin (single-object modes), else all of them."""
         if self.env.single_object_mode in {1, 2}:
             return bool(np.sum(in_bins) > 0)
         return bool(np.sum(in_bins) == len(self.bodies))
@@ -285,10 +291,7 @@ class PickPlaceSignals:
     def __call__(self, dense: bool) -> tuple[bool, float | None]:
         in_bins = self._in_bins()
         env = self.env
-        if env.single_object_mode in {1, 2}:
-            success = bool(np.sum(in_bins) > 0)
-        else:
-            success = bool(np.sum(in_bins) == len(self.bodies))
+        success = self._success(in_bins)
         if not dense:
             return success, None
         reward = np.sum(in_bins)

@@ -9,11 +9,11 @@ MuJoCo's own round trip of the compiled one: the same arrays, bit for bit (tests
 - where: `$DTDATA_CACHE_DIR/mjb`, else `$XDG_CACHE_HOME/dtdata/mjb`, else `~/.cache/dtdata/mjb`;
 - off: `DTDATA_MODEL_CACHE=0` (or `off`, `false`, `no`): every model is compiled, nothing is read or written;
 - bounded: at most `DTDATA_MODEL_CACHE_MB` MiB (default 2048); past it the least recently used models go;
-- safe: each model is written to a file of its own and renamed into place, so a reader sees a whole file or none,
-  and concurrent writers of one model write the same bytes; a reader loads through a hard link of its own, so a
-  file removed or replaced meanwhile is read whole or not at all. A file that does not load (a disk error, a
-  file not written by dtdata) is removed and the model compiled again. A cache folder that cannot be written is not an error: the model is compiled as
-  without the cache.
+- safe: each model is written to a partial file and renamed into place (dtdata.io.atomic), so a reader sees a
+  whole file or none, and concurrent writers of one model write the same bytes; a reader loads through a hard
+  link of its own, so a file removed or replaced meanwhile is read whole or not at all. A file that does not
+  load (a disk error, a file not written by dtdata) is removed and the model compiled again. A cache folder
+  that cannot be written is not an error: the model is compiled as without the cache.
 
 A process hashes each asset file once, and again when its size or modification time changes.
 robosuite's `sim.model.get_xml()` is MuJoCo's mj_saveLastXML, which writes the last model MuJoCo compiled from
@@ -46,13 +46,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dtdata.io.atomic import atomic_path
+
 log = logging.getLogger(__name__)
 
 ENV_OFF, ENV_DIR, ENV_LIMIT = "DTDATA_MODEL_CACHE", "DTDATA_CACHE_DIR", "DTDATA_MODEL_CACHE_MB"
 DEFAULT_LIMIT_MB = 2048
 _SUFFIX = ".mjb"
 _FORMAT = "dtdata-mjb-1"  # in every key: files of another layout are never read (they age out of the cache)
-_STALE_TEMP_S = 3600.0  # a temporary file this old was left by a killed writer
+_STALE_TEMP_S = 3600.0  # a partial file or private link this old was left by a killed process
 _FILE_ATTR = re.compile(r'\bfile="([^"]*)"')
 _OFF = {"0", "off", "false", "no"}
 
@@ -128,17 +130,12 @@ def _asset_digest(path: str) -> bytes | None:
 
 def compile_model(xml: str) -> Any:
     """mujoco.MjModel.from_xml_string(xml), through the cache when it is on; raises what MuJoCo raises."""
-    return load_model(xml)[0]
-
-
-def load_model(xml: str) -> tuple[Any, bool]:
-    """`compile_model`, and whether the model came from the cache (MuJoCo compiled no XML for it)."""
     import mujoco
 
     key = model_key(xml) if enabled() else None
     if key is None:
         stats.uncached += 1
-        return mujoco.MjModel.from_xml_string(xml), False
+        return mujoco.MjModel.from_xml_string(xml)
     folder = cache_dir()
     path = folder / f"{key}{_SUFFIX}"
     model = _load(path)
@@ -146,13 +143,13 @@ def load_model(xml: str) -> tuple[Any, bool]:
         stats.hits += 1
         with contextlib.suppress(OSError):
             os.utime(path)  # recently used: kept longest when the cache is trimmed
-        return model, True
+        return model
     model = mujoco.MjModel.from_xml_string(xml)
     if _write(model, folder, path):
         stats.writes += 1
     else:
         stats.uncached += 1
-    return model, False
+    return model
 
 
 def _load(path: Path) -> Any:
@@ -229,21 +226,13 @@ def _write(model: Any, folder: Path, path: Path) -> bool:
     limit = limit_bytes()
     if limit == 0:
         return False
-    temp = None
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd, temp = tempfile.mkstemp(dir=folder, prefix=f".{path.stem[:16]}.", suffix=".tmp")
-        os.close(fd)
-        mujoco.mj_saveModel(model, temp, None)
-        os.replace(temp, path)
-        temp = None
+        with atomic_path(path) as partial:  # dtdata's one staged-write scheme
+            mujoco.mj_saveModel(model, str(partial), None)
     except OSError as exc:
         log.debug("compiled-model cache: cannot write %s (%s)", path, exc)
         return False
-    finally:
-        if temp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(temp)
     trim(folder, limit, keep=path)
     return True
 
@@ -258,7 +247,7 @@ def trim(folder: Path, limit: int, keep: Path | None = None) -> None:
                 st = entry.stat()
             except OSError:
                 continue
-            if entry.name.endswith((".tmp", ".load")):
+            if entry.name.endswith((".partial", ".load")):
                 if now - st.st_mtime > _STALE_TEMP_S:
                     with contextlib.suppress(OSError):
                         os.unlink(entry.path)

@@ -132,7 +132,7 @@ def test_bounded_least_recently_used_go_first(cache, mesh, monkeypatch):
 
 def test_a_stale_temporary_file_is_swept_and_a_fresh_one_kept(cache, mesh):
     cache.mkdir(parents=True)
-    stale, fresh, link = cache / ".abc.1.tmp", cache / ".abc.2.tmp", cache / ".abc.3.load"
+    stale, fresh, link = cache / ".abc.1.partial", cache / ".abc.2.partial", cache / ".abc.3.load"
     for p in (stale, fresh, link):
         p.write_bytes(b"x")
     os.utime(stale, (1, 1))
