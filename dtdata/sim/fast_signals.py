@@ -11,6 +11,7 @@ MuJoCo's kinematics and collision detection only (`light_forward`), not the full
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -44,6 +45,11 @@ def _gripper_ids(env: Any, model: Any) -> list[tuple[int, list[frozenset[int]]]]
 def _contacts(data: Any) -> list[tuple[int, int]]:
     n = int(data.ncon)
     return list(zip(data.contact.geom1[:n].tolist(), data.contact.geom2[:n].tolist(), strict=True)) if n else []
+
+
+def _norm(d: np.ndarray) -> float:
+    """np.linalg.norm of a float64 vector, bit for bit (numpy computes sqrt(d.dot(d))), without its checks."""
+    return math.sqrt(d.dot(d))
 
 
 def _in_contact(contacts: list[tuple[int, int]], group: frozenset[int], other: frozenset[int]) -> bool:
@@ -140,16 +146,24 @@ class PickPlaceSignals:
         robot = env.robots[0]
         self.eef_sites = [robot.eef_site_id[arm] for arm in robot.arms]
         self.grippers = _gripper_ids(env, model)
+        # robosuite's constants of the arena (bin2_pos, bin_size, target_bin_placements), read per call by
+        # robosuite and fixed for the env's life: each object's bin bounds, as _not_in_bin computes them
+        self._bounds = [self._bin_bounds(i) for i in range(len(self.bodies))]
+        self._placements = np.array(env.target_bin_placements)
+        self._z_target = env.bin2_pos[2] + 0.25
+        self._quarter_bin = (env.bin_size[0] / 4.0, env.bin_size[1] / 4.0)
         self.observe = self._observe if self._observes_as_robosuite(env) else None
-        self._active: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, frozenset[int]]] = {}
+        self._active: dict[tuple[int, ...], tuple[np.ndarray, frozenset[int], np.ndarray]] = {}
+        self._object_pose: tuple[tuple[bytes, bytes], np.ndarray] | None = None  # see _pose_matrix
 
-    def _active_set(self, active: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, frozenset[int]]:
-        """The active objects' body ids and target bins as index arrays, and their contact geoms (kept per set)."""
+    def _active_set(self, active: tuple[int, ...]) -> tuple[np.ndarray, frozenset[int], np.ndarray]:
+        """The active objects' body ids (an index array), their contact geoms and their target bins' placements
+        (robosuite's target_bin_placements[target_bin_ids]), kept per set."""
         if (found := self._active.get(active)) is None:
+            target_bin_ids = np.array([self.target_ids[i] for i in active], dtype=np.intp)
             found = self._active[active] = (
                 np.array([self.bodies[i] for i in active], dtype=np.intp),
-                np.array([self.target_ids[i] for i in active], dtype=np.intp),
-                frozenset().union(*(self.object_geoms[i] for i in active)))
+                frozenset().union(*(self.object_geoms[i] for i in active)), self._placements[target_bin_ids])
         return found
 
     def _observes_as_robosuite(self, env: Any) -> bool:
@@ -189,7 +203,12 @@ class PickPlaceSignals:
     def _observe(self) -> dict[str, dict[str, np.ndarray]]:
         """observe_fidelity's values: robosuite's eef and object sensors run in robosuite's order on the env's
         observation cache (robomimic: one pass, so the object-to-eef values read the object pose the cache
-        holds from the state before; fresh: the object sensors once more), leaving the cache as they do."""
+        holds from the state before; fresh: the object sensors once more), leaving the cache as they do.
+
+        Each value is robosuite's own arithmetic on the same inputs, so what one pass computed is reused where
+        the next reads the same arrays: the gripper's world pose is the same in both passes (the eef sensors
+        run once), and the object pose matrix the fresh pass made is the one the next state's first pass reads
+        from the cache."""
         import robosuite.utils.transform_utils as T
 
         data, cache = self.data, self.env._obs_cache
@@ -203,14 +222,14 @@ class PickPlaceSignals:
 
         eef = put(eef_pos, np.array(data.site_xpos[self._eef_site]))
         put(eef_quat, T.convert_quat(data.xquat[self._eef_body], to="xyzw"))
+        world_pose = T.pose_inv(T.pose2mat((cache[eef_pos], cache[eef_quat])))
         out = {}
         for mode in ("robomimic", "fresh"):
-            put(world, T.pose_inv(T.pose2mat((cache[eef_pos], cache[eef_quat])))
-                if eef_pos in cache and eef_quat in cache else np.eye(4))
+            put(world, world_pose)
             if any(n not in cache for n in (pos, quat, world)):
                 rel_pos = np.zeros(3)
             else:
-                rel_pose = T.pose_in_A_to_pose_in_B(T.pose2mat((cache[pos], cache[quat])), cache[world])
+                rel_pose = T.pose_in_A_to_pose_in_B(self._pose_matrix(cache[pos], cache[quat]), cache[world])
                 rel_pos, cache[to_quat] = T.mat2pose(rel_pose)
             parts = [put(to_pos, rel_pos), put(to_quat, cache[to_quat] if to_quat in cache else np.zeros(4)),
                      put(pos, np.array(data.xpos[self._obj_body])),
@@ -219,7 +238,18 @@ class PickPlaceSignals:
                          "object": np.concatenate([np.atleast_1d(np.array(v)) for v in parts])}
         return out
 
-    def _not_in_bin(self, obj_pos: np.ndarray, bin_id: int) -> bool:
+    def _pose_matrix(self, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+        """T.pose2mat((pos, quat)), made once per pose: a function of the values alone, kept for the last."""
+        import robosuite.utils.transform_utils as T
+
+        key = (pos.tobytes(), quat.tobytes())
+        kept = self._object_pose
+        if kept is None or kept[0] != key:
+            kept = self._object_pose = (key, T.pose2mat((pos, quat)))
+        return kept[1]
+
+    def _bin_bounds(self, bin_id: int) -> tuple[float, float, float, float, float, float]:
+        """robosuite's not_in_bin bounds of bin `bin_id`: x low/high, y low/high, z low/high."""
         env = self.env
         bin_x_low = env.bin2_pos[0]
         bin_y_low = env.bin2_pos[1]
@@ -229,18 +259,21 @@ class PickPlaceSignals:
             bin_y_low -= env.bin_size[1] / 2
         bin_x_high = bin_x_low + env.bin_size[0] / 2
         bin_y_high = bin_y_low + env.bin_size[1] / 2
-        return not (bin_x_low < obj_pos[0] < bin_x_high and bin_y_low < obj_pos[1] < bin_y_high
-                    and env.bin2_pos[2] < obj_pos[2] < env.bin2_pos[2] + 0.1)
+        return (bin_x_low, bin_x_high, bin_y_low, bin_y_high, env.bin2_pos[2], env.bin2_pos[2] + 0.1)
 
     def _in_bins(self) -> np.ndarray:
-        """robosuite's objects_in_bins, as _check_success sets it."""
+        """robosuite's objects_in_bins, as _check_success sets it (a norm is sqrt(d·d), as np.linalg.norm's)."""
         data = self.data
+        xpos, site_xpos = data.xpos, data.site_xpos
         in_bins = np.zeros(len(self.bodies))
         for i, body in enumerate(self.bodies):
-            obj_pos = data.xpos[body]
-            dist = min([np.linalg.norm(data.site_xpos[site] - obj_pos) for site in self.eef_sites])
+            obj_pos = xpos[body]
+            dist = min([_norm(site_xpos[site] - obj_pos) for site in self.eef_sites])
             r_reach = 1 - np.tanh(10.0 * dist)
-            in_bins[i] = int((not self._not_in_bin(obj_pos, i)) and r_reach < 0.6)
+            x_low, x_high, y_low, y_high, z_low, z_high = self._bounds[i]
+            x, y, z = obj_pos.tolist()
+            in_bin = x_low < x < x_high and y_low < y < y_high and z_low < z < z_high
+            in_bins[i] = int(in_bin and r_reach < 0.6)
         return in_bins
 
     def success(self) -> bool:
@@ -249,37 +282,36 @@ class PickPlaceSignals:
     def _success(self, in_bins: np.ndarray) -> bool:
         """_check_success's answer: one object in its bin (single-object modes), else all of them."""
         if self.env.single_object_mode in {1, 2}:
-            return bool(np.sum(in_bins) > 0)
-        return bool(np.sum(in_bins) == len(self.bodies))
+            return bool(in_bins.sum() > 0)
+        return bool(in_bins.sum() == len(self.bodies))
 
     def _staged(self, in_bins: np.ndarray) -> tuple[Any, Any, Any, Any]:
         reach_mult, grasp_mult, lift_mult, hover_mult = 0.1, 0.35, 0.5, 0.7
-        data, env = self.data, self.env
-        active = tuple(i for i in range(len(self.bodies)) if not in_bins[i])
-        bodies, target_bin_ids, geoms = self._active_set(active)
+        data = self.data
+        active = tuple([i for i, inside in enumerate(in_bins.tolist()) if not inside])
+        bodies, geoms, placements = self._active_set(active)
         r_reach = 0.0
         if active:
-            dists = [min([np.linalg.norm(data.xpos[b] - data.site_xpos[site]) for site, _ in self.grippers])
-                     for b in bodies]
+            xpos, site_xpos = data.xpos, data.site_xpos
+            dists = [min([_norm(xpos[b] - site_xpos[site]) for site, _ in self.grippers]) for b in bodies]
             r_reach = (1 - np.tanh(10.0 * min(dists))) * reach_mult
         contacts = _contacts(data)
         grasping = any(all(_in_contact(contacts, pad, geoms) for pad in pads) for _, pads in self.grippers)
         r_grasp = int(grasping) * grasp_mult
         r_lift = 0.0
         if active and r_grasp > 0.0:
-            z_target = env.bin2_pos[2] + 0.25
             object_z_locs = data.xpos[bodies][:, 2]
-            z_dists = np.maximum(z_target - object_z_locs, 0.0)
+            z_dists = np.maximum(self._z_target - object_z_locs, 0.0)
             r_lift = grasp_mult + (1 - np.tanh(15.0 * min(z_dists))) * (lift_mult - grasp_mult)
         r_hover = 0.0
         if active:
-            placements = env.target_bin_placements
             object_xy_locs = data.xpos[bodies][:, :2]
-            y_check = np.abs(object_xy_locs[:, 1] - placements[target_bin_ids, 1]) < env.bin_size[1] / 4.0
-            x_check = np.abs(object_xy_locs[:, 0] - placements[target_bin_ids, 0]) < env.bin_size[0] / 4.0
+            x_quarter, y_quarter = self._quarter_bin
+            y_check = np.abs(object_xy_locs[:, 1] - placements[:, 1]) < y_quarter
+            x_check = np.abs(object_xy_locs[:, 0] - placements[:, 0]) < x_quarter
             objects_above_bins = np.logical_and(x_check, y_check)
             objects_not_above_bins = np.logical_not(objects_above_bins)
-            dists = np.linalg.norm(placements[target_bin_ids, :2] - object_xy_locs, axis=1)
+            dists = np.linalg.norm(placements[:, :2] - object_xy_locs, axis=1)
             r_hover_all = np.zeros(len(active))
             r_hover_all[objects_above_bins] = lift_mult + (1 - np.tanh(10.0 * dists[objects_above_bins])) * (
                 hover_mult - lift_mult)
@@ -294,7 +326,7 @@ class PickPlaceSignals:
         success = self._success(in_bins)
         if not dense:
             return success, None
-        reward = np.sum(in_bins)
+        reward = in_bins.sum()
         reward += max(self._staged(in_bins))
         if env.reward_scale is not None:
             reward *= env.reward_scale
