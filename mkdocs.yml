@@ -64,4 +64,5 @@ nav:
       - Experiments: experiments/README.md
       - "Experiment: n-step returns": experiments/nstep-lift.md
       - "Experiment: prompts": experiments/prompts-lift.md
-      - "Experiment: mixing": experiments/mixing-lift.md
+      - "Experiment: mixing (Lift)": experiments/mixing-lift.md
+      - "Experiment: mixing (Can)": experiments/mixing-can.md
