@@ -4,6 +4,11 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 ORACLE  := $(VENV)/.oracle
+# Installs go through uv (pinned in constraints.txt, itself installed with the venv's pip): it fetches and unpacks
+# wheels in parallel and compiles their bytecode on every core, half of pip's set-up time here. Like pip, it looks
+# in PIP_FIND_LINKS' folders (where a machine keeps its CPU torch wheel), and keeps no cache (--no-cache).
+UV      := $(BIN)/python -m uv pip install --python $(BIN)/python --quiet --no-cache --compile-bytecode \
+           $(foreach d,$(PIP_FIND_LINKS),--find-links $(d))
 DEMO    ?= demo-out
 
 .PHONY: install test demo lint bench clean check-lerobot check-minari check-viewer reproduce mutate docs
@@ -13,28 +18,28 @@ install: $(STAMP)
 # Re-runs only when the dependency files change; otherwise a no-op.
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,ray]'
+	$(BIN)/python -m pip install --quiet -c constraints.txt uv
+	$(UV) -c constraints.txt -e '.[dev,ray]'
 	touch $(STAMP)
 
 # robomimic's own scripts, the tests' oracle. --no-deps: its metadata asks for torchvision and transformers<5,
 # which do not install beside the pinned CPU torch; the few packages its data scripts import are listed here and
 # torchvision/diffusers/matplotlib are import-only stubs (tests/robomimic_oracle.py).
 $(ORACLE): $(STAMP)
-	$(BIN)/python -m pip install --quiet -c constraints.txt psutil imageio pillow tensorboardX termcolor tqdm huggingface_hub
-	$(BIN)/python -m pip install --quiet --no-deps -c constraints.txt praxis-robomimic
+	$(UV) -c constraints.txt psutil imageio pillow tensorboardX termcolor tqdm huggingface_hub
+	$(UV) --no-deps -c constraints.txt praxis-robomimic
 	touch $(ORACLE)
 
-# Every core (pytest-xdist; one module's tests stay on one worker, so its fixtures are built once), the 15
-# slowest tests listed at the end.
+# Every core (pytest-xdist; one module's tests stay on one worker, so its fixtures are built once; modules handed
+# out in collection order, the longest first: tests/conftest.py LONGEST_FIRST), the 15 slowest tests listed at the end.
 test: install $(ORACLE)
-	$(BIN)/python -m pytest -q -n auto --dist loadscope --durations=15
+	$(BIN)/python -m pytest -q -n auto --dist loadscope --no-loadscope-reorder --durations=15
 
 # Mutation testing of the pure modules against the fast tests (pyproject.toml [tool.mutmut]); the score and
 # every survivor, with why it is harmless, are in TESTING.md (scripts/mutation_report.py checks the list).
 # Results are kept in mutants/: a later run redoes only what changed (rm -rf mutants to start over).
 mutate: install
-	$(BIN)/python -m pip install --quiet -c constraints.txt mutmut
+	$(UV) -c constraints.txt mutmut
 	$(BIN)/mutmut run --max-children 2
 	$(BIN)/python scripts/mutation_report.py
 
@@ -42,7 +47,7 @@ mutate: install
 # it. The CLI reference is generated from the CLI's own --help (docs/hooks.py); the guide's tested blocks run in
 # tests/test_docs.py.
 docs: install
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[docs]'
+	$(UV) -c constraints.txt -e '.[docs]'
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
 lint: install
@@ -54,11 +59,11 @@ demo: install
 # The seed's result table on generated Lift-All and Can-All -> RESULTS.md (hours on 2 cores: RESULTS.md says how
 # many; resumable, finished runs kept in results/). QUICK=1: one seed, 20 episodes, a quarter of the budget.
 reproduce: install
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[results]'
+	$(UV) -c constraints.txt -e '.[results]'
 	$(BIN)/python scripts/reproduce.py $(if $(QUICK),--quick)
 
 bench: install $(ORACLE)
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,bench]'
+	$(UV) -c constraints.txt -e '.[dev,bench]'
 	$(BIN)/python -m benchmarks.run
 
 # LeRobot's own loader on exports of a generated store, an image store and a video store (--video), from a venv of

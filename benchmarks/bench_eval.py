@@ -207,9 +207,7 @@ def section(r: dict[str, Any]) -> str:
         "seeded reset and the load of its recorded model, per step the policy, env.step, a forward, success and "
         "shaped reward, the observation read, reward and return-to-go bookkeeping); the floor is the same envs "
         "and seeds set up by the same code, then only env.step of the actions dtdata chose. "
-        f"{loop['repeats']} alternating rounds, medians (benchmarks/bench_eval.py). The machine was busy "
-        "(its 2 cores shared with a background job at nice 19 and other test runs): only the ratios mean "
-        "something.",
+        f"{loop['repeats']} alternating rounds, medians (benchmarks/bench_eval.py).",
         "",
         "| side | seconds, median | best | steps/s (median) |",
         "|---|---|---|---|",

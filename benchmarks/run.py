@@ -240,6 +240,7 @@ def main() -> None:
     results.setdefault("run", run_id if not only else
                        time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(saved.stat().st_mtime)))
     os.environ.update(MODEL_CACHE_OFF)
+    load_at_start = os.getloadavg()[0]
     for name, measure in _sections(args).items():
         if only and name not in only:
             continue
@@ -251,6 +252,8 @@ def main() -> None:
             results[name] = value
     if not only:
         results["seconds"] = time.time() - t0
+        # how busy the machine was: other work on its cores moves every absolute figure (ratios less)
+        results["load_1min"] = {"start": load_at_start, "end": os.getloadavg()[0], "cores": os.cpu_count()}
     args.workdir.mkdir(parents=True, exist_ok=True)
     saved.write_text(json.dumps(results, indent=1, default=str))
     write_report(results, args.out, seconds=results.get("seconds"))
@@ -435,6 +438,14 @@ def _provenance(results: dict[str, Any]) -> list[str]:
             + (f" of {full}." if full else "."), ""]
 
 
+def _load(results: dict[str, Any]) -> str:
+    load = results.get("load_1min")
+    if not load:
+        return ""
+    return (f" The 1-minute load average was {load['start']:.2f} as the run began and {load['end']:.2f} as it "
+            f"ended, on {load['cores']} cores.")
+
+
 def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> None:
     seconds = seconds if seconds is not None else results.get("seconds", 0.0)
     sections = [
@@ -442,7 +453,7 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         "",
         f"`make bench` on {platform.machine()}, {platform.python_version()}, "
         f"{results.get('run', time.strftime('%Y-%m-%d'))}; {seconds:.0f} s in all. Ratios are measured side by side "
-        "in this one run.",
+        "in this one run." + _load(results),
         "",
         *_provenance(results),
         "## Against the targets",

@@ -22,12 +22,37 @@ os.environ["COLUMNS"] = "200"
 GEN_SIZES = {"ph": 4, "mh": 6, "mg": 6}
 
 
+#: The modules that take longest, longest first, with their seconds in one quiet `make test` on 2 cores
+#: (2026-12-24). `make test` hands whole modules to its workers in collection order (--dist loadscope
+#: --no-loadscope-reorder), so these start first and the short ones fill in after them: longest first keeps
+#: one worker from starting a minute-long module while the other runs out of work. Order only: which tests run
+#: and what they assert does not depend on it. A module not listed keeps its place after these.
+LONGEST_FIRST = (
+    "test_corpus.py",  # 86 s: robomimic's own scripts build the corpus
+    "test_engines.py",  # 67 s: a Ray instance and its actors
+    "test_reproduce.py",  # 65 s: the tiny reproduction, end to end
+    "test_obs_semantics.py",  # 47 s
+    "test_docs.py",  # 46 s: the getting-started session
+    "test_obs.py",  # 35 s
+    "test_store_concurrency.py",  # 32 s
+    "test_relabel.py",  # 30 s
+    "test_can.py",  # 27 s
+    "test_cut_oracle.py",  # 22 s
+    "test_evaluate.py",  # 18 s
+)
+
+
 def pytest_collection_modifyitems(items) -> None:
     """Every test that needs generated data (robosuite rollouts, directly or through another fixture) is
-    marked `sim`; `pytest -m "not sim"` runs the rest, the fast tests `make mutate` mutates against."""
+    marked `sim`; `pytest -m "not sim"` runs the rest, the fast tests `make mutate` mutates against. Then the
+    modules of LONGEST_FIRST are moved to the front, in its order (a stable sort: within a module, and among the
+    other modules, the order is pytest's own)."""
     for item in items:
         if "generated" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.sim)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)) if item.path.parent.name == "tests"
+               else len(rank))
 
 
 @pytest.fixture(scope="session", autouse=True)

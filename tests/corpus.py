@@ -40,7 +40,7 @@ TASKS = {"lift": "Lift", "can": "PickPlaceCan"}
 DEMOS = {"lift": 3, "can": 2}
 MAX_STEPS = {"lift": 150, "can": 400}
 LINGER = 3  # steps recorded after the first success
-IMAGE_STEPS = 30  # the image file's one demo: the first steps of the first expert demo
+IMAGE_STEPS = 15  # the image file's one demo: the first steps of the first expert demo
 LOW_DIM = {
     "ld_d0": ["--done_mode", "0"],
     "ld_d2": ["--done_mode", "2"],
