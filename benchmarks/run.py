@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -241,21 +242,36 @@ def main() -> None:
                        time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(saved.stat().st_mtime)))
     os.environ.update(MODEL_CACHE_OFF)
     load_at_start = os.getloadavg()[0]
+    partial = args.workdir / "results.partial.json"  # every finished section, so a failure late in a long run
+    done: list[str] = []                               # loses only the section it happened in
     for name, measure in _sections(args).items():
         if only and name not in only:
             continue
         started = time.time()
-        value = measure()
+        try:
+            value = measure()
+        except BaseException:
+            left = [s for s in SECTIONS if s not in done and (not only or s in only)]
+            print(f"benchmark section {name!r} failed; the sections measured before it are in {partial}: copy it "
+                  f"to {saved} and run `python -m benchmarks.run --only {','.join(left)}` to measure the rest",
+                  file=sys.stderr)
+            raise
         if value is not None:
             value["measured_in"] = run_id
             value["measured_s"] = time.time() - started
             results[name] = value
+        done.append(name)
+        args.workdir.mkdir(parents=True, exist_ok=True)
+        tmp = partial.with_suffix(".tmp")
+        tmp.write_text(json.dumps(results, indent=1, default=str))
+        tmp.replace(partial)
     if not only:
         results["seconds"] = time.time() - t0
         # how busy the machine was: other work on its cores moves every absolute figure (ratios less)
         results["load_1min"] = {"start": load_at_start, "end": os.getloadavg()[0], "cores": os.cpu_count()}
     args.workdir.mkdir(parents=True, exist_ok=True)
     saved.write_text(json.dumps(results, indent=1, default=str))
+    partial.unlink(missing_ok=True)
     write_report(results, args.out, seconds=results.get("seconds"))
     print(args.out.read_text())
 
