@@ -242,35 +242,29 @@ def main() -> None:
                        time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(saved.stat().st_mtime)))
     os.environ.update(MODEL_CACHE_OFF)
     load_at_start = os.getloadavg()[0]
-    partial = args.workdir / "results.partial.json"  # every finished section, so a failure late in a long run
-    done: list[str] = []                               # loses only the section it happened in
-    for name, measure in _sections(args).items():
-        if only and name not in only:
-            continue
+    # every finished section is saved as the run goes, so a failure late in a long run loses only its own section
+    partial = args.workdir / "results.partial.json"
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    todo = {name: measure for name, measure in _sections(args).items() if not only or name in only}
+    for i, (name, measure) in enumerate(todo.items()):
         started = time.time()
         try:
             value = measure()
         except BaseException:
-            left = [s for s in SECTIONS if s not in done and (not only or s in only)]
             print(f"benchmark section {name!r} failed; the sections measured before it are in {partial}: copy it "
-                  f"to {saved} and run `python -m benchmarks.run --only {','.join(left)}` to measure the rest",
+                  f"to {saved} and run `python -m benchmarks.run --only {','.join(list(todo)[i:])}` to measure the rest",
                   file=sys.stderr)
             raise
         if value is not None:
             value["measured_in"] = run_id
             value["measured_s"] = time.time() - started
             results[name] = value
-        done.append(name)
-        args.workdir.mkdir(parents=True, exist_ok=True)
-        tmp = partial.with_suffix(".tmp")
-        tmp.write_text(json.dumps(results, indent=1, default=str))
-        tmp.replace(partial)
+        _write_json(partial, results)
     if not only:
         results["seconds"] = time.time() - t0
         # how busy the machine was: other work on its cores moves every absolute figure (ratios less)
         results["load_1min"] = {"start": load_at_start, "end": os.getloadavg()[0], "cores": os.cpu_count()}
-    args.workdir.mkdir(parents=True, exist_ok=True)
-    saved.write_text(json.dumps(results, indent=1, default=str))
+    _write_json(saved, results)
     partial.unlink(missing_ok=True)
     write_report(results, args.out, seconds=results.get("seconds"))
     print(args.out.read_text())
@@ -452,6 +446,13 @@ def _provenance(results: dict[str, Any]) -> list[str]:
     return [f"Measured again alone, on the code of that time (`python -m benchmarks.run --only ...`, each section's "
             f"sides still side by side): {runs}. Every other section is from the full run"
             + (f" of {full}." if full else "."), ""]
+
+
+def _write_json(path: Path, results: dict[str, Any]) -> None:
+    from dtdata.io.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(results, indent=1, default=str))
 
 
 def _load(results: dict[str, Any]) -> str:

@@ -51,8 +51,7 @@ def pytest_collection_modifyitems(items) -> None:
         if "generated" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.sim)
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)) if item.path.parent.name == "tests"
-               else len(rank))
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 @pytest.fixture(scope="session", autouse=True)
