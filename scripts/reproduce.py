@@ -99,7 +99,8 @@ MAX_STEPS = {"lift": 4000, "can": 16000}
 CHECKPOINT = "checkpoint.pt"
 
 FULL = {"lift": {"ph": 20, "mh": 30, "mg": 150}, "can": {"ph": 20, "mh": 30, "mg": 390}}
-TINY = {"lift": {"ph": 2, "mh": 6, "mg": 3}, "can": {"ph": 2, "mh": 6, "mg": 3}}
+#: --tiny: the fewest demos with every tier in "All" (MH needs one per operator, six)
+TINY = {"lift": {"ph": 1, "mh": 6, "mg": 1}, "can": {"ph": 1, "mh": 6, "mg": 1}}
 
 
 class Runner:

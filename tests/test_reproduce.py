@@ -14,8 +14,10 @@ from reproduce_report import findings  # noqa: E402
 
 
 def _reproduce(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """The tiny table, one process per command (--workers 1): the suite already keeps every core busy, so a pool
+    would only add its start-up; the pools themselves are tested beside the commands that use them."""
     cmd = [sys.executable, str(SCRIPTS / "reproduce.py"), "--tiny", "--tasks", "lift", "--rows", "dt1",
-           "--seeds", "0,1", "--episodes", "1", "--targets", "p10,max", "--out", str(out),
+           "--seeds", "0,1", "--episodes", "1", "--targets", "p10,max", "--workers", "1", "--out", str(out),
            "--results", str(out / "RESULTS.md"), *extra]
     return subprocess.run(cmd, capture_output=True, text=True)
 
