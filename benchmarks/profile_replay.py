@@ -1,0 +1,63 @@
+"""Where the replay loop's time goes on one raw file: `python -m benchmarks.profile_replay FILE.hdf5 TASK`.
+
+The loop of `make bench`'s replay-loop measure (benchmarks.bench_relabel.replay_loop): every episode of the file
+through one warm Replayer with the fast path (model loads, per-state signals and fidelity, the final step),
+once unprofiled for its states/s, then once under cProfile, printed by own time and by cumulative time.
+`make bench` writes the file it measures Can on to bench-out/relabel/can-data/can_mg.hdf5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import pstats
+import time
+from pathlib import Path
+
+import h5py
+
+from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, Replayer
+
+
+def episodes(path: Path) -> tuple[dict, list[EpisodeInput]]:
+    with h5py.File(path, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
+        eps = []
+        for i, name in enumerate(names):
+            g = f["data"][name]
+            obs = {k: g["obs"][k][()] for k in FIDELITY_KEYS if "obs" in g and k in g["obs"]}
+            rewards = g["rewards"][()] if "rewards" in g else None
+            eps.append(EpisodeInput(i, g.attrs["model_file"], g["states"][()], g["actions"][()], obs, rewards))
+    return env_args, eps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("file", type=Path)
+    parser.add_argument("task", choices=("lift", "can"))
+    parser.add_argument("--top", type=int, default=18, help="functions listed per ordering")
+    args = parser.parse_args()
+    env_args, eps = episodes(args.file)
+    rep = Replayer(env_args, args.task, frozenset({"success", "dense"}), fast=True)
+    rep.replay(eps[0])  # warm: the first full model load
+    states = sum(len(ep.states) for ep in eps)
+    t0 = time.perf_counter()
+    for ep in eps:
+        rep.replay(ep)
+    print(f"{len(eps)} episodes, {states} states: {states / (time.perf_counter() - t0):,.0f} states/s unprofiled")
+    prof = cProfile.Profile()
+    prof.enable()
+    for ep in eps:
+        rep.replay(ep)
+    prof.disable()
+    for order in ("tottime", "cumulative"):
+        out = io.StringIO()
+        pstats.Stats(prof, stream=out).sort_stats(order).print_stats(args.top)
+        print(out.getvalue())
+
+
+if __name__ == "__main__":
+    main()
