@@ -113,14 +113,11 @@ def profile_relabel(store_path: Path, workdir: Path) -> str:
     return s.getvalue()
 
 
-def replay_loop(hdf5: Path, repeats: int = 3, task: str = "lift", limit: int | None = None) -> dict[str, Any]:
-    """The replay loop alone, in this process, on one core: every episode of the raw file through one warm
-    Replayer (model loads, per-state signals and fidelity, the final step), with the fast path and through
-    robosuite's own reward and success, alternating. States per second of each, and their ratio."""
+def raw_episodes(hdf5: Path, limit: int | None = None) -> tuple[dict[str, Any], list[Any]]:
+    """A raw file's env_args and its first `limit` demos (every demo when None) as replay inputs, in demo order."""
     import h5py
 
-    from benchmarks.timing import alternate, ratio
-    from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, Replayer
+    from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput
 
     with h5py.File(hdf5, "r") as f:
         env_args = json.loads(f["data"].attrs["env_args"])
@@ -128,6 +125,17 @@ def replay_loop(hdf5: Path, repeats: int = 3, task: str = "lift", limit: int | N
                             {k: g["obs"][k][()] for k in FIDELITY_KEYS if "obs" in g and k in g["obs"]},
                             g["rewards"][()] if "rewards" in g else None)
                for i, g in enumerate(f["data"][n] for n in sorted(f["data"], key=lambda n: int(n.split("_")[1]))[:limit])]
+    return env_args, eps
+
+
+def replay_loop(hdf5: Path, repeats: int = 3, task: str = "lift", limit: int | None = None) -> dict[str, Any]:
+    """The replay loop alone, in this process, on one core: every episode of the raw file through one warm
+    Replayer (model loads, per-state signals and fidelity, the final step), with the fast path and through
+    robosuite's own reward and success, alternating. States per second of each, and their ratio."""
+    from benchmarks.timing import alternate, ratio
+    from dtdata.sim.replay import Replayer
+
+    env_args, eps = raw_episodes(hdf5, limit)
     signals = frozenset({"success", "dense"})
     reps = {fast: Replayer(env_args, task, signals, fast=fast) for fast in (True, False)}
     for rep in reps.values():

@@ -11,27 +11,12 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
-import json
 import pstats
 import time
 from pathlib import Path
 
-import h5py
-
-from dtdata.sim.replay import FIDELITY_KEYS, EpisodeInput, Replayer
-
-
-def episodes(path: Path) -> tuple[dict, list[EpisodeInput]]:
-    with h5py.File(path, "r") as f:
-        env_args = json.loads(f["data"].attrs["env_args"])
-        names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
-        eps = []
-        for i, name in enumerate(names):
-            g = f["data"][name]
-            obs = {k: g["obs"][k][()] for k in FIDELITY_KEYS if "obs" in g and k in g["obs"]}
-            rewards = g["rewards"][()] if "rewards" in g else None
-            eps.append(EpisodeInput(i, g.attrs["model_file"], g["states"][()], g["actions"][()], obs, rewards))
-    return env_args, eps
+from benchmarks.bench_relabel import raw_episodes
+from dtdata.sim.replay import Replayer
 
 
 def main() -> None:
@@ -40,7 +25,7 @@ def main() -> None:
     parser.add_argument("task", choices=("lift", "can"))
     parser.add_argument("--top", type=int, default=18, help="functions listed per ordering")
     args = parser.parse_args()
-    env_args, eps = episodes(args.file)
+    env_args, eps = raw_episodes(args.file)
     rep = Replayer(env_args, args.task, frozenset({"success", "dense"}), fast=True)
     rep.replay(eps[0])  # warm: the first full model load
     states = sum(len(ep.states) for ep in eps)

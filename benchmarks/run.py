@@ -69,16 +69,15 @@ def _relabel_section(r: dict[str, Any]) -> str:
         "fidelity observations from cached MuJoCo ids after MuJoCo's kinematics and collision detection only;",
         "tests hold them equal to robosuite's reward(), _check_success() and observables bit for bit. A task",
         "without one goes through robosuite. What is left: per episode, the one env.step that produces the",
-        "unstored final state (~10 ms, mostly robosuite's controller); per run, ~2.5-3 s that one process must pay",
+        f"unstored final state ({_final_step_ms(r.get('replay_loop'))}, mostly robosuite's controller); per run,",
+        "~2.5-3 s (a timeline of one run, 2026-12-15) that one process must pay",
         "before its first episode and that a second worker cannot share: Python and dtdata's imports (~0.4 s),",
         "importing robosuite (~0.5 s), building its env (~1.2-1.6 s, most of it MuJoCo's first compile of the",
         "meshes; robosuite's second, robot-only compile is skipped), and per worker the first recorded model",
         "(~0.3 s); after the replay, the merge and the rewrite of the steps part. The workers are forked after",
         "the env build and take tasks of at most 16 episodes, at least 8 per worker, so that they finish",
         "together. With start-up and writes S and replay R, the 2-worker gain is at most (S + R) / (S + R/2):",
-        "it grows with the file. On the 300-demo file S is about 3.8 s of the 1-worker run's 9 s (timeline,",
-        "one run: 2.9 s to the first episode, 0.9 s of release, rewrite and exit after the last), which caps",
-        "2 workers at about 1.4x there; at 1500 demos (below) the replay is most of the run.",
+        "it grows with the file: at 1500 demos (below) the replay is most of the run.",
         "`--no-fidelity` skips the observation comparison.",
     ])
 
@@ -114,6 +113,14 @@ def _relabel_large_section(r: dict[str, Any]) -> list[str]:
         f"{r['scaling_2_vs_1']:.2f}x ({r['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         "",
     ]
+
+
+def _final_step_ms(loop: dict[str, Any] | None) -> str:
+    """The per-episode cost of the one real step, from the replay loop's two floors (with and without it)."""
+    if not loop:
+        return "one step"
+    ms = 1000 * (loop["floor_final"]["median"] - loop["floor"]["median"]) / loop["episodes"]
+    return f"{ms:.0f} ms on Lift here"
 
 
 def _replay_loop_lines(loop: dict[str, Any] | None, task: str = "Lift") -> list[str]:
