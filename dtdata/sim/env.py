@@ -426,12 +426,25 @@ def observe(env: Any, mode: str = "fresh") -> dict[str, np.ndarray]:
     env._update_observables(force=True)
     if mode == "fresh":
         env._update_observables(force=True)
-    raw = env._get_observations()
-    out: dict[str, np.ndarray] = {"object": np.array(raw["object-state"])}
+    # What env._get_observations() returns, less the modality concatenations this never reads but object-state
+    # (a tenth of a low-dim `dtdata obs` run): the active observables' current values in their order, and the
+    # object modality's values concatenated as robosuite does (scalars as 1-element arrays).
+    current: list[tuple[str, Any]] = []
+    objects: list[np.ndarray] = []
+    for name, observable in env._observables.items():
+        if observable.is_enabled() and observable.is_active():
+            value = observable.obs
+            current.append((name, value))
+            if observable.modality == "object":
+                objects.append(np.array([value] if type(value) in {int, float} or not value.shape else value))
+    if not objects:
+        raise SimulationError("the env has no active object observables (robosuite's object-state)",
+                              field="obs")
+    out: dict[str, np.ndarray] = {"object": np.concatenate(objects, axis=-1)}
     for robot in env.robots:
         prefix = robot.robot_model.naming_prefix
-        for key, value in raw.items():
-            if key.startswith(prefix) and key not in out and not key.endswith("proprio-state"):
+        for key, value in current:
+            if key.startswith(prefix) and key not in out:
                 out[key] = np.array(value)
     return out
 
