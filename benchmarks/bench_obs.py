@@ -5,13 +5,17 @@ them): low-dim (MG demos) and two 84x84 cameras (PH demos). robomimic's script w
 runs with `--next-obs`. Every timed run is a fresh process from start to exit (imports, env and renderer builds
 included) on a fresh copy of the converted store; robomimic's script, dtdata with 1 worker and with 2 alternate
 for `repeats` rounds (benchmarks/timing.py), reported by median and minimum. robomimic's script runs in one
-process; the renderer is whatever MuJoCo picks here (EGL: Mesa's llvmpipe on a machine without a GPU).
+process; the renderer is whatever MuJoCo picks here (EGL: Mesa's llvmpipe on a machine without a GPU). One more
+dtdata run per workload, 1 worker in this process under cProfile, shows where its time goes.
 """
 
 from __future__ import annotations
 
+import cProfile
+import io
 import json
 import os
+import pstats
 import shutil
 import subprocess
 import sys
@@ -50,6 +54,41 @@ def dtdata_obs(store: Path, workdir: Path, workers: int, cameras: tuple[str, ...
     return seconds
 
 
+#: parts of a `dtdata obs` run, by the cumulative time of the function that does each (file part, name); parts
+#: nest as listed: the per-state reads hold the state set, the observables and the frames; the final steps hold
+#: their own reads
+PARTS = {
+    "per-state reads (Observer._read)": ("sim/observe.py", "_read"),
+    "  set state + mj_forward (sim.env.set_state)": ("sim/env.py", "set_state"),
+    "  robosuite's observables (sim.env.observe)": ("sim/env.py", "observe"),
+    "  frames (sim.env.render_frame)": ("sim/env.py", "render_frame"),
+    "final steps, one real step per demo (Observer._final)": ("sim/observe.py", "_final"),
+    "  robosuite's env.step (controller, 25 substeps)": ("robosuite/environments/base.py", "step"),
+    "env and renderer build (sim.env.make_env)": ("sim/env.py", "make_env"),
+    "writing shards (io.shards.write)": ("io/shards.py", "write"),
+}
+
+
+def profile_obs(store: Path, workdir: Path, cameras: tuple[str, ...], size: int) -> dict[str, Any]:
+    """One `dtdata obs --next-obs` run, 1 worker, in this process under cProfile: seconds per part (PARTS)
+    and the top functions by own time."""
+    from dtdata.pipelines.obs import ObsConfig, run
+
+    dst = workdir / "store-profile"
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(store, dst, symlinks=True)
+    prof = cProfile.Profile()
+    prof.enable()
+    run(ObsConfig(dst, cameras=cameras, size=size, next_obs=True))
+    prof.disable()
+    stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
+    where = {label: sum(v[3] for (f, _, n), v in stats.items() if n == name and part in f)
+             for label, (part, name) in PARTS.items()}
+    s = io.StringIO()
+    pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(12)
+    return {"total_s": sum(v[2] for v in stats.values()), "where": where, "top": s.getvalue()}
+
+
 def _workload(workdir: Path, src: Path, cameras: tuple[str, ...], size: int, repeats: int,
               demos: int | None) -> dict[str, Any]:
     from benchmarks.timing import alternate, ratio
@@ -71,11 +110,12 @@ def _workload(workdir: Path, src: Path, cameras: tuple[str, ...], size: int, rep
         side["states_per_s_best"] = summary.steps / side["min"]
     own, scaling = ratio(t["robomimic"], t["dtdata_1"]), ratio(t["dtdata_1"], t["dtdata_2"])
     own2 = ratio(t["robomimic"], t["dtdata_2"])
+    profile = profile_obs(store, workdir, cameras, size)
     return {"episodes": summary.episodes, "states": summary.steps, "cameras": list(cameras), "size": size,
             "repeats": repeats, **t,
             "speedup_vs_robomimic": own["median"], "speedup_vs_robomimic_of_best": own["min"],
             "speedup_2_vs_robomimic": own2["median"], "speedup_2_vs_robomimic_of_best": own2["min"],
-            "scaling_2_vs_1": scaling["median"], "scaling_2_vs_1_of_best": scaling["min"]}
+            "scaling_2_vs_1": scaling["median"], "scaling_2_vs_1_of_best": scaling["min"], "profile": profile}
 
 
 def bench_obs(workdir: Path, *, mg: int = 200, image_demos: int = 6, size: int = 84, repeats: int = 3,
@@ -116,15 +156,34 @@ def section(r: dict[str, Any]) -> str:
             f"{w['speedup_2_vs_robomimic']:.2f}x robomimic's; {w['scaling_2_vs_1']:.2f}x "
             f"({w['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         ]
-    lines += [
-        "",
-        "Where the image time goes: MuJoCo's offscreen render of one 84x84 frame on Mesa's llvmpipe (~40 ms to draw",
-        "and ~45 ms to read back on a loaded 2-core machine; shadows and reflections render the scene's ~350k",
-        "mesh vertices three times), the same call robomimic makes: the pixels are equal, so the per-frame",
-        "cost is too. dtdata saves what surrounds it: robomimic rebuilds its simulator and renderer twice per",
-        "demo (env.reset and reset_from_xml_string); dtdata patches later demos' models into the live one and",
-        "keeps one renderer per worker. Hardware EGL (a GPU) was not measured: no GPU machine was available.",
-    ]
+    lines += ["", "Where dtdata's time goes: one more run per workload, 1 worker, in one process under cProfile (cumulative",
+              "seconds; indented parts are inside the part above them, and the final steps' reads are counted in both",
+              "the per-state reads and the final steps):", ""]
+    for name, w in (("low-dim", r["low_dim"]), ("2 cameras", r["image"])):
+        prof = w.get("profile")
+        if not prof:
+            continue
+        total = prof["total_s"]
+        lines += [f"| {name}: part of the run ({total:.2f} s profiled) | seconds | share |", "|---|---|---|"]
+        lines += [f"| {label.replace('  ', '&nbsp;&nbsp;')} | {v:.2f} | {100 * v / total:.0f}% |"
+                  for label, v in prof["where"].items() if v > 0]
+        lines.append("")
+    image_prof = r["image"].get("profile")
+    if image_prof:
+        frames = (r["image"]["states"] + r["image"]["episodes"]) * len(r["image"]["cameras"])
+        per_frame = 1000 * image_prof["where"]["  frames (sim.env.render_frame)"] / frames
+        lines += [
+            f"A frame costs {per_frame:.0f} ms under the profiler ({frames} frames): MuJoCo's offscreen render on "
+            f"{r['renderer']}, the same call robomimic makes (the pixels are equal, so the per-frame cost is "
+            "too). dtdata saves what surrounds it: robomimic rebuilds its simulator and renderer twice per demo "
+            "(env.reset and reset_from_xml_string); dtdata patches later demos' models into the live one and keeps "
+            "one renderer per worker. Hardware EGL (a GPU) was not measured.",
+            "",
+        ]
+    low_prof = r["low_dim"].get("profile")
+    if low_prof:
+        lines += ["Top functions by own time, low-dim:", "", "```",
+                  "\n".join(low_prof["top"].strip().splitlines()[:22]), "```"]
     return "\n".join(lines)
 
 
