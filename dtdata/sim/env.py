@@ -431,11 +431,11 @@ def observe(env: Any, mode: str = "fresh") -> dict[str, np.ndarray]:
     # object modality's values concatenated as robosuite does (scalars as 1-element arrays).
     current: list[tuple[str, Any]] = []
     objects: list[np.ndarray] = []
-    for name, observable in env._observables.items():
-        if observable.is_enabled() and observable.is_active():
-            value = observable.obs
+    for name, observable in env._observables.items():  # robosuite's is_enabled(), is_active(), .obs, .modality
+        if observable._enabled and observable._active:
+            value = observable._current_observed_value
             current.append((name, value))
-            if observable.modality == "object":
+            if observable._sensor.__modality__ == "object":
                 objects.append(np.array([value] if type(value) in {int, float} or not value.shape else value))
     if not objects:
         raise SimulationError("the env has no active object observables (robosuite's object-state)",
