@@ -224,6 +224,7 @@ class PickPlaceSignals:
         put(eef_quat, T.convert_quat(data.xquat[self._eef_body], to="xyzw"))
         world_pose = T.pose_inv(T.pose2mat((cache[eef_pos], cache[eef_quat])))
         out = {}
+        pose: list[np.ndarray] = []  # the object's own position and quaternion: the same in both passes
         for mode in ("robomimic", "fresh"):
             put(world, world_pose)
             if any(n not in cache for n in (pos, quat, world)):
@@ -231,11 +232,11 @@ class PickPlaceSignals:
             else:
                 rel_pose = T.pose_in_A_to_pose_in_B(self._pose_matrix(cache[pos], cache[quat]), cache[world])
                 rel_pos, cache[to_quat] = T.mat2pose(rel_pose)
-            parts = [put(to_pos, rel_pos), put(to_quat, cache[to_quat] if to_quat in cache else np.zeros(4)),
-                     put(pos, np.array(data.xpos[self._obj_body])),
-                     put(quat, T.convert_quat(data.xquat[self._obj_body], to="xyzw"))]
-            out[mode] = {"robot0_eef_pos": np.array(eef),
-                         "object": np.concatenate([np.atleast_1d(np.array(v)) for v in parts])}
+            parts = [put(to_pos, rel_pos), put(to_quat, cache[to_quat] if to_quat in cache else np.zeros(4))]
+            if not pose:  # the second pass's sensors would read the same data again and cache equal values
+                pose = [put(pos, np.array(data.xpos[self._obj_body])),
+                        put(quat, T.convert_quat(data.xquat[self._obj_body], to="xyzw"))]
+            out[mode] = {"robot0_eef_pos": np.array(eef), "object": np.concatenate(parts + pose)}
         return out
 
     def _pose_matrix(self, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
