@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
+import signal
+import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -16,11 +19,28 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
-def _init_worker() -> None:
+_PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
+
+
+def _init_worker(parent: int) -> None:
     # One env per worker and one core each: BLAS/OpenMP threads would only fight over the cores.
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["MKL_NUM_THREADS"] = "1"
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    die_with_parent(parent)
+
+
+def die_with_parent(parent: int) -> None:
+    """On Linux, end this worker when the command that started it dies, however it died: a killed command
+    (a scheduler's SIGTERM, kill -9) would otherwise leave its workers waiting for work that never comes."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before prctl took effect
+        os._exit(1)
 
 
 def map_ordered(
@@ -44,7 +64,8 @@ def map_ordered(
         return
     window = window or 4 * workers
     ctx = mp.get_context(start_method)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(os.getpid(),)) as pool:
         pending: deque[Future[R]] = deque()
         try:
             for item in items:
