@@ -156,9 +156,12 @@ def section(r: dict[str, Any]) -> str:
             f"{w['speedup_2_vs_robomimic']:.2f}x robomimic's; {w['scaling_2_vs_1']:.2f}x "
             f"({w['scaling_2_vs_1_of_best']:.2f}x) 1 worker |",
         ]
-    lines += ["", "Where dtdata's time goes: one more run per workload, 1 worker, in one process under cProfile (cumulative",
-              "seconds; indented parts are inside the part above them, and the final steps' reads are counted in both",
-              "the per-state reads and the final steps):", ""]
+    if any(w.get("profile") for w in (r["low_dim"], r["image"])):
+        lines += ["", "Where dtdata's time goes: one more run per workload, 1 worker, in one process under cProfile "
+                  "(cumulative seconds; indented parts are inside the part above them, and the final steps' reads "
+                  "are counted in both the per-state reads and the final steps):", ""]
+    else:
+        lines += ["", "This run kept no profile of dtdata's side (its results predate the section's profile)."]
     for name, w in (("low-dim", r["low_dim"]), ("2 cameras", r["image"])):
         prof = w.get("profile")
         if not prof:
