@@ -17,9 +17,7 @@ itself, a fresh process each, with 1 and 2 workers (alternating), and a cProfile
 from __future__ import annotations
 
 import cProfile
-import io
 import json
-import pstats
 import shutil
 import statistics
 import subprocess
@@ -88,7 +86,8 @@ def floor_loop(spec: Any, seeds: list[int], actions: list[list[Any]]) -> dict[st
 
 def _where(prof: cProfile.Profile) -> dict[str, float]:
     """Seconds (cumulative) of the parts of a rollout, from a profile of rollout_seeds."""
-    stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
+    from benchmarks.timing import cumulative_by_part
+
     parts = {
         "episode set-up (_begin: reset, model load)": ("sim/rollout.py", "_begin"),
         "env.step (robosuite: controller, 25 substeps)": ("robosuite/environments/base.py", "step"),
@@ -100,10 +99,9 @@ def _where(prof: cProfile.Profile) -> dict[str, float]:
         "reward so far (rewards registry compute)": ("dtdata/rewards.py", "compute"),
         "windows (RolloutContext.observe/record)": ("learn/windows.py", "observe"),
     }
-    out = {label: sum(v[3] for (f, _, n), v in stats.items() if n == name and part in f)
-           for label, (part, name) in parts.items()}
-    out["windows (RolloutContext.observe/record)"] += sum(
-        v[3] for (f, _, n), v in stats.items() if n == "record" and "learn/windows.py" in f)
+    out = cumulative_by_part(prof, parts)
+    out["windows (RolloutContext.observe/record)"] += cumulative_by_part(
+        prof, {"record": ("learn/windows.py", "record")})["record"]
     return out
 
 
@@ -118,7 +116,7 @@ def _share(loop: dict[str, Any], part: str) -> str:
 
 
 def bench_rollout_loop(spec: Any, episodes: int, repeats: int) -> dict[str, Any]:
-    from benchmarks.timing import alternate
+    from benchmarks.timing import alternate, own_total, profiled, top_functions
     from dtdata.sim import rollout as RO
 
     seeds = list(range(episodes))
@@ -141,14 +139,9 @@ def bench_rollout_loop(spec: Any, episodes: int, repeats: int) -> dict[str, Any]
     t = alternate({"dtdata": dtdata, "floor": floor}, repeats)
     steps_only = statistics.median(f["steps_only"] for f in floors)
     setup = statistics.median(f["setup"] for f in floors)
-    prof = cProfile.Profile()
-    prof.enable()
-    RO.rollout_seeds(spec, seeds)
-    prof.disable()
-    s = io.StringIO()
-    pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(14)
+    prof = profiled(lambda: RO.rollout_seeds(spec, seeds))
     where = _where(prof)
-    total = sum(v[2] for v in pstats.Stats(prof).stats.values())  # every function's own time
+    total = own_total(prof)
     return {
         "episodes": episodes, "steps": steps, "horizon": spec.horizon, "repeats": repeats, **t,
         "dtdata_steps_per_s": steps / t["dtdata"]["median"], "floor_steps_per_s": steps / t["floor"]["median"],
@@ -156,7 +149,7 @@ def bench_rollout_loop(spec: Any, episodes: int, repeats: int) -> dict[str, Any]
         "ratio_to_floor": t["floor"]["median"] / t["dtdata"]["median"],
         "ratio_to_floor_of_best": t["floor"]["min"] / t["dtdata"]["min"],
         "ratio_to_floor_steps_only": steps_only / t["dtdata"]["median"],
-        "profile_total_s": total, "where": where, "profile": s.getvalue(),
+        "profile_total_s": total, "where": where, "profile": top_functions(prof, 14),
     }
 
 

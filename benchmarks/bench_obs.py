@@ -11,11 +11,8 @@ dtdata run per workload, 1 worker in this process under cProfile, shows where it
 
 from __future__ import annotations
 
-import cProfile
-import io
 import json
 import os
-import pstats
 import shutil
 import subprocess
 import sys
@@ -57,11 +54,12 @@ def dtdata_obs(store: Path, workdir: Path, workers: int, cameras: tuple[str, ...
 #: parts of a `dtdata obs` run, by the cumulative time of the function that does each (file part, name); parts
 #: nest as listed: the per-state reads hold the state set, the observables and the frames; the final steps hold
 #: their own reads
+FRAMES = "  frames (sim.env.render_frame)"
 PARTS = {
     "per-state reads (Observer._read)": ("sim/observe.py", "_read"),
     "  set state + mj_forward (sim.env.set_state)": ("sim/env.py", "set_state"),
     "  robosuite's observables (sim.env.observe)": ("sim/env.py", "observe"),
-    "  frames (sim.env.render_frame)": ("sim/env.py", "render_frame"),
+    FRAMES: ("sim/env.py", "render_frame"),
     "final steps, one real step per demo (Observer._final)": ("sim/observe.py", "_final"),
     "  robosuite's env.step (controller, 25 substeps)": ("robosuite/environments/base.py", "step"),
     "env and renderer build (sim.env.make_env)": ("sim/env.py", "make_env"),
@@ -72,21 +70,14 @@ PARTS = {
 def profile_obs(store: Path, workdir: Path, cameras: tuple[str, ...], size: int) -> dict[str, Any]:
     """One `dtdata obs --next-obs` run, 1 worker, in this process under cProfile: seconds per part (PARTS)
     and the top functions by own time."""
+    from benchmarks.timing import cumulative_by_part, own_total, profiled, top_functions
     from dtdata.pipelines.obs import ObsConfig, run
 
     dst = workdir / "store-profile"
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(store, dst, symlinks=True)
-    prof = cProfile.Profile()
-    prof.enable()
-    run(ObsConfig(dst, cameras=cameras, size=size, next_obs=True))
-    prof.disable()
-    stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
-    where = {label: sum(v[3] for (f, _, n), v in stats.items() if n == name and part in f)
-             for label, (part, name) in PARTS.items()}
-    s = io.StringIO()
-    pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(12)
-    return {"total_s": sum(v[2] for v in stats.values()), "where": where, "top": s.getvalue()}
+    prof = profiled(lambda: run(ObsConfig(dst, cameras=cameras, size=size, next_obs=True)))
+    return {"total_s": own_total(prof), "where": cumulative_by_part(prof, PARTS), "top": top_functions(prof, 12)}
 
 
 def _workload(workdir: Path, src: Path, cameras: tuple[str, ...], size: int, repeats: int,
@@ -174,7 +165,7 @@ def section(r: dict[str, Any]) -> str:
     image_prof = r["image"].get("profile")
     if image_prof:
         frames = (r["image"]["states"] + r["image"]["episodes"]) * len(r["image"]["cameras"])
-        per_frame = 1000 * image_prof["where"]["  frames (sim.env.render_frame)"] / frames
+        per_frame = 1000 * image_prof["where"][FRAMES] / frames
         lines += [
             f"A frame costs {per_frame:.0f} ms under the profiler ({frames} frames): MuJoCo's offscreen render on "
             f"{r['renderer']}, the same call robomimic makes (the pixels are equal, so the per-frame cost is "

@@ -14,10 +14,7 @@ timed in alternating rounds (benchmarks/timing.py) and reported by median and mi
 
 from __future__ import annotations
 
-import cProfile
-import io
 import json
-import pstats
 import shutil
 import subprocess
 import sys
@@ -99,18 +96,13 @@ def dtdata_relabel(store_path: Path, workdir: Path, workers: int) -> dict[str, A
 
 def profile_relabel(store_path: Path, workdir: Path) -> str:
     """Where one worker's time goes: cProfile of the pipeline in this process, top functions by own time."""
+    from benchmarks.timing import profiled, top_functions
     from dtdata.pipelines.relabel import RelabelConfig, run
 
     dst = workdir / "store-profile"
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(store_path, dst)
-    prof = cProfile.Profile()
-    prof.enable()
-    run(RelabelConfig(dst))
-    prof.disable()
-    s = io.StringIO()
-    pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(12)
-    return s.getvalue()
+    return top_functions(profiled(lambda: run(RelabelConfig(dst))), 12)
 
 
 def raw_episodes(hdf5: Path, limit: int | None = None) -> tuple[dict[str, Any], list[Any]]:

@@ -9,13 +9,11 @@ once unprofiled for its states/s, then once under cProfile, printed by own time 
 from __future__ import annotations
 
 import argparse
-import cProfile
-import io
-import pstats
 import time
 from pathlib import Path
 
 from benchmarks.bench_relabel import raw_episodes
+from benchmarks.timing import profiled, top_functions
 from dtdata.sim.replay import Replayer
 
 
@@ -33,15 +31,9 @@ def main() -> None:
     for ep in eps:
         rep.replay(ep)
     print(f"{len(eps)} episodes, {states} states: {states / (time.perf_counter() - t0):,.0f} states/s unprofiled")
-    prof = cProfile.Profile()
-    prof.enable()
-    for ep in eps:
-        rep.replay(ep)
-    prof.disable()
+    prof = profiled(lambda: [rep.replay(ep) for ep in eps])
     for order in ("tottime", "cumulative"):
-        out = io.StringIO()
-        pstats.Stats(prof, stream=out).sort_stats(order).print_stats(args.top)
-        print(out.getvalue())
+        print(top_functions(prof, args.top, order))
 
 
 if __name__ == "__main__":

@@ -5,6 +5,9 @@ shared and one run moves by ±30%: a single timing of each side says little.
 
 from __future__ import annotations
 
+import cProfile
+import io
+import pstats
 import statistics
 import time
 from collections.abc import Callable
@@ -48,3 +51,31 @@ def per_call(fn: Callable[[], object], number: int, warmup: int = 2) -> Callable
 def ratio(slow: dict[str, Any], fast: dict[str, Any]) -> dict[str, float]:
     """slow / fast by median and by minimum."""
     return {"median": slow["median"] / fast["median"], "min": slow["min"] / fast["min"]}
+
+
+def profiled(fn: Callable[[], object]) -> cProfile.Profile:
+    """fn() once under cProfile, in this process."""
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    return prof
+
+
+def top_functions(prof: cProfile.Profile, n: int, order: str = "tottime") -> str:
+    """pstats' listing of the `n` first functions by `order`."""
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats(order).print_stats(n)
+    return out.getvalue()
+
+
+def own_total(prof: cProfile.Profile) -> float:
+    """Every function's own time: the seconds the profile covers."""
+    return sum(v[2] for v in pstats.Stats(prof).stats.values())
+
+
+def cumulative_by_part(prof: cProfile.Profile, parts: dict[str, tuple[str, str]]) -> dict[str, float]:
+    """label -> cumulative seconds of the functions named `name` in a file whose path holds `part`."""
+    stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
+    return {label: sum(v[3] for (f, _, n), v in stats.items() if n == name and part in f)
+            for label, (part, name) in parts.items()}
