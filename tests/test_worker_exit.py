@@ -1,5 +1,6 @@
-"""A killed command leaves no workers behind: the local engine's pool workers end with the process that started
-them (Linux: PR_SET_PDEATHSIG), however it died, instead of waiting for work that never comes."""
+"""A killed command leaves no workers behind: the workers of every pool dtdata starts (engines.local.process_pool,
+here through the local engine's map) end with the process that started them (Linux: PR_SET_PDEATHSIG), however
+it died, instead of waiting for work that never comes."""
 
 from __future__ import annotations
 

@@ -22,15 +22,28 @@ R = TypeVar("R")
 _PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 
 
-def _init_worker(parent: int) -> None:
+def _init_worker() -> None:
     # One env per worker and one core each: BLAS/OpenMP threads would only fight over the cores.
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["MKL_NUM_THREADS"] = "1"
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
-    die_with_parent(parent)
 
 
-def die_with_parent(parent: int) -> None:
+def process_pool(workers: int, *, start_method: str = "spawn", initializer: Callable[..., object] | None = None,
+                 initargs: tuple[Any, ...] = ()) -> ProcessPoolExecutor:
+    """A process pool whose workers end with this process (_die_with_parent), then run `initializer(*initargs)`:
+    every pool dtdata starts is made here."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(start_method),
+                               initializer=_start_worker, initargs=(os.getpid(), initializer, initargs))
+
+
+def _start_worker(parent: int, initializer: Callable[..., object] | None, initargs: tuple[Any, ...]) -> None:
+    _die_with_parent(parent)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def _die_with_parent(parent: int) -> None:
     """On Linux, end this worker when the command that started it dies, however it died: a killed command
     (a scheduler's SIGTERM, kill -9) would otherwise leave its workers waiting for work that never comes."""
     if not sys.platform.startswith("linux"):
@@ -63,9 +76,7 @@ def map_ordered(
             yield fn(*args, item)
         return
     window = window or 4 * workers
-    ctx = mp.get_context(start_method)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(os.getpid(),)) as pool:
+    with process_pool(workers, start_method=start_method, initializer=_init_worker) as pool:
         pending: deque[Future[R]] = deque()
         try:
             for item in items:

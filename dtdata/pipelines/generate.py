@@ -24,18 +24,15 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import multiprocessing
-import os
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import KW_ONLY, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dtdata.engines.local import die_with_parent
+from dtdata.engines.local import process_pool
 from dtdata.errors import ConfigError
 from dtdata.progress import Progress
 from dtdata.sim import scripted
@@ -149,11 +146,6 @@ def _specs(config: GenerateConfig, source: str) -> list[EpisodeSpec]:
     return out
 
 
-def _init_worker(task: str, parent: int) -> None:
-    die_with_parent(parent)  # a killed generate leaves no workers behind
-    init_worker(task)
-
-
 @contextlib.contextmanager
 def _episode_runner(config: GenerateConfig) -> Iterator[Callable[[list[EpisodeSpec]], Iterator[Episode]]]:
     """A function that records specs in order: in this process, or over a pool of `workers` processes."""
@@ -162,9 +154,8 @@ def _episode_runner(config: GenerateConfig) -> Iterator[Callable[[list[EpisodeSp
         recorder = Recorder(config.task)
         yield lambda specs: (recorder.record(spec) for spec in specs)
         return
-    ctx = multiprocessing.get_context("spawn")  # MuJoCo state and forked parents do not mix well
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(config.task, os.getpid())) as pool:
+    # spawned: MuJoCo state and forked parents do not mix well
+    with process_pool(workers, start_method="spawn", initializer=init_worker, initargs=(config.task,)) as pool:
         yield lambda specs: pool.map(record_in_worker, specs, chunksize=1)
 
 
