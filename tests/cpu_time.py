@@ -16,7 +16,6 @@ import json
 import os
 import resource
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -27,8 +26,8 @@ FOLDER = os.environ.get("DTDATA_CPU_TIMES")
 
 def _usage() -> tuple[float, ...]:
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return (time.perf_counter(), me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime,
-            me.ru_stime + kids.ru_stime, me.ru_minflt + kids.ru_minflt)
+    return (me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime, me.ru_stime + kids.ru_stime,
+            me.ru_minflt + kids.ru_minflt)
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -38,11 +37,11 @@ def pytest_runtest_protocol(item, nextitem):
         return
     before = _usage()
     yield
-    wall, own, children, system, faults = (b - a for a, b in zip(before, _usage(), strict=True))
+    own, children, system, faults = (b - a for a, b in zip(before, _usage(), strict=True))
     Path(FOLDER).mkdir(parents=True, exist_ok=True)
     worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
     with open(Path(FOLDER) / f"{worker}.jsonl", "a") as f:
-        f.write(json.dumps({"test": item.nodeid, "wall": wall, "own": own, "children": children,
+        f.write(json.dumps({"test": item.nodeid, "own": own, "children": children,
                             "system": system, "minor_faults": faults}) + "\n")
 
 
