@@ -25,6 +25,7 @@ import numpy as np
 
 from dtdata.errors import ConfigError, SimulationError
 from dtdata.schemas import TASKS, task_of  # noqa: F401  (the task table is the store's; re-exported here)
+from dtdata.sim import stepper
 from dtdata.sim.model_cache import compile_model, guard_xml, robosuite_compiles
 from dtdata.sim.models import ModelPatcher
 
@@ -565,7 +566,7 @@ def step_to_next_state(
     """
     set_state(env, state)
     restore_controllers(env, initial_state=initial_state, previous_actions=previous_actions)
-    env.step(np.asarray(action, dtype=np.float64))
+    stepper.step(env, np.asarray(action, dtype=np.float64))
     return get_state(env)
 
 

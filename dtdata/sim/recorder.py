@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from dtdata.sim import scripted
+from dtdata.sim import scripted, stepper
 
 SOURCE_CODE = {"ph": 0, "mh": 1, "mg": 2}  # folded into every episode's seed
 
@@ -130,7 +130,7 @@ def rollout(env: Any, spec: EpisodeSpec, model_file: str) -> Episode:
     for t in range(spec.max_steps):
         states.append(sim.get_state(env))
         action = policy.act(*scripted.task_inputs(env, spec.task))
-        env.step(action)
+        stepper.step(env, action)
         actions.append(action)
         if first_success is None and sim.check_success(env):
             first_success = t

@@ -29,7 +29,7 @@ import numpy as np
 from dtdata import rewards as R
 from dtdata.learn.prompts import PromptWindows, attach
 from dtdata.learn.windows import RolloutContext
-from dtdata.sim import memory, workers
+from dtdata.sim import memory, stepper, workers
 from dtdata.stats import EpisodeRow
 
 log = logging.getLogger(__name__)
@@ -214,7 +214,7 @@ def _step(env: Any, ep: EpisodeRollout, action: np.ndarray, obs_mode: str) -> di
     ep.states.append(E.get_state(env))
     ep.actions.append(action)
     cache = E.observation_cache(env)
-    env.step(action)
+    stepper.step(env, action)
     env.sim.forward()  # step() ends on a physics step: bring derived quantities up to the new state
     success, dense = E.read_signals(env)
     ep.success.append(success)
