@@ -5,7 +5,7 @@ episode runs to the horizon, so both sides step the same number of times). Then,
 
 - dtdata: `sim.rollout.rollout_seeds(spec, seeds)`, the loop each evaluate worker runs: per episode the reset to
   its seed and the load of its recorded model (`_begin`), per step the policy's action (one call per
-  episode), env.step, a forward, success and the shaped reward, the observation read, the reward and
+  episode), the env step (sim.stepper), a forward, success and the shaped reward, the observation read, the reward and
   return-to-go bookkeeping and the recorded state.
 - floor: the same envs and seeds, each episode set up by the same `_begin`, then env.step of the actions the
   dtdata side chose, nothing else. `floor_steps_only` is that loop without the per-episode set-up.
@@ -90,7 +90,7 @@ def _where(prof: cProfile.Profile) -> dict[str, float]:
 
     parts = {
         "episode set-up (_begin: reset, model load)": ("sim/rollout.py", "_begin"),
-        "env.step (robosuite: controller, 25 substeps)": ("robosuite/environments/base.py", "step"),
+        "env step (sim.stepper: controller, 25 substeps)": ("sim/stepper.py", "step"),
         "policy (act_each: windows to torch, forward)": ("sim/rollout.py", "act_each"),
         "observation reads (sim.env.observe)": ("sim/env.py", "observe"),
         "success and shaped reward (read_signals)": ("sim/env.py", "read_signals"),
@@ -108,7 +108,7 @@ def _where(prof: cProfile.Profile) -> dict[str, float]:
 def _share(loop: dict[str, Any], part: str) -> str:
     where, total = loop["where"], loop["profile_total_s"]
     if part == "rest":
-        extra = [k for k in where if not k.startswith(("episode set-up", "env.step", "policy"))]
+        extra = [k for k in where if not k.startswith(("episode set-up", "env", "policy"))]
         value = sum(where[k] for k in extra)
     else:
         value = next(v for k, v in where.items() if k.startswith(part))
@@ -197,7 +197,8 @@ def section(r: dict[str, Any]) -> str:
         f"A generated Lift run (a DT trained for 20 steps: every episode runs to the horizon, {loop['horizon']} "
         f"steps). In one process on one core, {loop['episodes']} episodes stepped side by side "
         f"({loop['steps']} steps): dtdata is evaluate's rollout loop (`sim.rollout.rollout_seeds`: per episode the "
-        "seeded reset and the load of its recorded model, per step the policy, env.step, a forward, success and "
+        "seeded reset and the load of its recorded model, per step the policy, the env step (`sim.stepper`: "
+        "robosuite's env.step bit for bit, without its controller layers), a forward, success and "
         "shaped reward, the observation read, reward and return-to-go bookkeeping); the floor is the same envs "
         "and seeds set up by the same code, then only env.step of the actions dtdata chose. "
         f"{loop['repeats']} alternating rounds, medians (benchmarks/bench_eval.py).",
@@ -223,7 +224,7 @@ def section(r: dict[str, Any]) -> str:
         where,
         "",
         f"What stands between the loop and its floor is the policy: {_share(loop, 'policy')}% of the profiled "
-        f"time against env.step's {_share(loop, 'env.step')}%, everything else dtdata adds (observation reads, "
+        f"time against the env step's {_share(loop, 'env')}%, everything else dtdata adds (observation reads, "
         f"signals, the forward, bookkeeping) {_share(loop, 'rest')}%. It is one batch-1 forward per episode and "
         "step, on one thread: a batched call is not batch-invariant on CPU, and an episode's actions must not "
         "depend on the episodes beside it (sim/rollout.py). The loop calls the policy's forward and head "

@@ -61,7 +61,7 @@ PARTS = {
     "  robosuite's observables (sim.env.observe)": ("sim/env.py", "observe"),
     FRAMES: ("sim/env.py", "render_frame"),
     "final steps, one real step per demo (Observer._final)": ("sim/observe.py", "_final"),
-    "  robosuite's env.step (controller, 25 substeps)": ("robosuite/environments/base.py", "step"),
+    "  env step (sim.stepper: controller, 25 substeps)": ("sim/stepper.py", "step"),
     "env and renderer build (sim.env.make_env)": ("sim/env.py", "make_env"),
     "writing shards (io.shards.write)": ("io/shards.py", "write"),
 }

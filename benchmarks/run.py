@@ -208,7 +208,7 @@ def _targets(results: dict[str, Any]) -> str:
 
 
 SECTIONS = ("relabel", "relabel_small", "relabel_large", "convert", "images", "obs", "sampler", "train", "inspect",
-            "inspect_images", "engines", "eval", "startup", "scale")
+            "inspect_images", "engines", "step", "eval", "startup", "scale")
 
 
 def main() -> None:
@@ -358,6 +358,11 @@ def _sections(args: argparse.Namespace) -> dict[str, Any]:
         size = dict(episodes=4, length=20, frames="synthetic", reference_episodes=2) if tiny else {}
         return bench_inspect_images(work / "inspect_images", repeats=n, **size)
 
+    def step() -> dict[str, Any]:
+        from benchmarks.bench_step import bench_step
+
+        return bench_step(**(dict(steps=20, repeats=n) if tiny else dict(repeats=max(n, 5))))
+
     def eval_() -> dict[str, Any]:
         from benchmarks.bench_eval import bench_eval
 
@@ -377,7 +382,7 @@ def _sections(args: argparse.Namespace) -> dict[str, Any]:
 
     return {"relabel": relabel, "relabel_small": relabel_small, "relabel_large": relabel_large, "convert": convert,
             "images": images, "obs": obs, "sampler": sampler, "train": train, "inspect": inspect,
-            "inspect_images": inspect_images, "engines": engines, "eval": eval_, "startup": startup, "scale": scale}
+            "inspect_images": inspect_images, "engines": engines, "step": step, "eval": eval_, "startup": startup, "scale": scale}
 
 
 #: every section but `startup` runs dtdata with the compiled-model cache off, so that each of its fresh processes
@@ -541,6 +546,10 @@ def write_report(results: dict[str, Any], out: Path, seconds: float | None) -> N
         sections += ["", _inspect_images_section(results["inspect_images"])]
     if "engines" in results:
         sections += ["", _engines_section(results["engines"])]
+    if "step" in results:
+        from benchmarks.bench_step import section as step_section
+
+        sections += ["", *step_section(results["step"])]
     if "eval" in results:
         from benchmarks.bench_eval import section as eval_section
 
