@@ -10,6 +10,10 @@ ORACLE  := $(VENV)/.oracle
 UV      := $(BIN)/python -m uv pip install --python $(BIN)/python --quiet --no-cache --compile-bytecode \
            $(foreach d,$(PIP_FIND_LINKS),--find-links $(d))
 DEMO    ?= demo-out
+# dtdata's own modules byte-compiled before a run: uv compiles what it installs but not an editable install's
+# source, and where PYTHONDONTWRITEBYTECODE is set (as on this project's machines) every process compiled them
+# again, about 0.4 CPU s for each command that imports the simulator and torch. Only stale files are redone.
+COMPILE := $(BIN)/python -m compileall -q -j 0 dtdata tests benchmarks scripts
 
 .PHONY: install test demo lint bench clean check-lerobot check-minari check-viewer reproduce mutate docs
 
@@ -33,6 +37,7 @@ $(ORACLE): $(STAMP)
 # Every core (pytest-xdist; one module's tests stay on one worker, so its fixtures are built once; modules handed
 # out in collection order, the longest first: tests/conftest.py LONGEST_FIRST), the 15 slowest tests listed at the end.
 test: install $(ORACLE)
+	$(COMPILE)
 	$(BIN)/python -m pytest -q -n auto --dist loadscope --no-loadscope-reorder --durations=15
 
 # Mutation testing of the pure modules against the fast tests (pyproject.toml [tool.mutmut]); the score and
@@ -54,16 +59,19 @@ lint: install
 	$(BIN)/ruff check dtdata tests benchmarks
 
 demo: install
+	$(COMPILE)
 	DEMO=$(DEMO) bash scripts/demo.sh
 
 # The seed's result table on generated Lift-All and Can-All -> RESULTS.md (hours on 2 cores: RESULTS.md says how
 # many; resumable, finished runs kept in results/). QUICK=1: one seed, 20 episodes, a quarter of the budget.
 reproduce: install
 	$(UV) -c constraints.txt -e '.[results]'
+	$(COMPILE)
 	$(BIN)/python scripts/reproduce.py $(if $(QUICK),--quick)
 
 bench: install $(ORACLE)
 	$(UV) -c constraints.txt -e '.[dev,bench]'
+	$(COMPILE)
 	$(BIN)/python -m benchmarks.run
 
 # LeRobot's own loader on exports of a generated store, an image store and a video store (--video), from a venv of
