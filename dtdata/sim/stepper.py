@@ -58,7 +58,6 @@ class _Plan:
         import mujoco
         from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
-        self.refs = [weakref.ref(o) for o in _owners(env)]  # weak: a plan never keeps a dropped sim alive
         self.mj_jac_site, self.mj_full_m = mujoco.mj_jacSite, mujoco.mj_fullM
         self.opspace_matrices, self.nullspace_torques = opspace_matrices, nullspace_torques
         self.orientation_error = orientation_error
@@ -77,11 +76,6 @@ class _Plan:
         self.jac = (np.zeros((3, nv)), np.zeros((3, nv)), np.zeros((3, nv)), np.zeros((3, nv)))
         self.full_mass = np.ndarray(shape=(nv, nv), dtype=np.float64, order="C")
 
-    def current(self, env: Any) -> bool:
-        """Whether `env` still has the sim, robot and controllers this plan was resolved for."""
-        owners = _owners(env)
-        return len(owners) == len(self.refs) and all(r() is o for r, o in zip(self.refs, owners, strict=True))
-
     def control(self, env: Any) -> None:
         model, data = env.sim.model._model, env.sim.data._data
         robot = env.robots[0]
@@ -90,8 +84,7 @@ class _Plan:
         qvel, qpos = data.qvel, data.qpos
         site_xpos, site_xmat = data.site_xpos, data.site_xmat
         for arm, (_, base, _, _) in self.arms.items():  # composite.update_state()
-            controllers[arm].update_origin(site_xpos[base].copy(),
-                                                               site_xmat[base].reshape([3, 3]).copy())
+            controllers[arm].update_origin(site_xpos[base].copy(), site_xmat[base].reshape([3, 3]).copy())
         applied = composite._applied_action_dict
         applied.clear()
         enabled = robot._enabled_parts
@@ -163,17 +156,24 @@ def _index(index: Any) -> Any:
 
 
 def _owners(env: Any) -> list[Any]:
-    composite = env.robots[0].composite_controller
-    return [env.sim, env.sim.model, env.robots[0], composite, *composite.part_controllers.values()]
+    """What a plan is resolved from: the sim and its model, each robot, its composite and part controllers."""
+    out = [env.sim, env.sim.model]
+    for robot in getattr(env, "robots", ()):
+        composite = robot.composite_controller
+        out += [robot, composite, *composite.part_controllers.values()]
+    return out
 
 
 def _plan(env: Any) -> _Plan | None:
-    """The fast plan for `env`, resolved on first use and again whenever its sim, robot or controllers change."""
-    plan = env.__dict__.get("_dtdata_step_plan")
-    if plan is not None and plan.current(env):
-        return plan
+    """The fast plan for `env` (None: it goes through env.step), resolved on first use and again whenever its
+    sim, robots or controllers change. The owners are held weakly: a plan never keeps a dropped sim alive."""
+    owners = _owners(env)
+    seen = env.__dict__.get("_dtdata_step_owners")
+    if seen is not None and len(seen) == len(owners) and all(r() is o for r, o in zip(seen, owners, strict=True)):
+        return env.__dict__["_dtdata_step_plan"]
     plan = _Plan(env) if _supported(env) else None
     env.__dict__["_dtdata_step_plan"] = plan
+    env.__dict__["_dtdata_step_owners"] = [weakref.ref(o) for o in owners]
     return plan
 
 
