@@ -15,6 +15,9 @@ the sum of its commands' (their CPU seconds are kept too: on a busy machine wall
 Each finished run's records (its stamp, run.json, eval.json, metrics.parquet) are also copied to RECORDS
 (`results/` for the whole table, committed beside RESULTS.md): a later sitting on another machine takes a run
 from there instead of training it again, and every figure in RESULTS.md can be traced to its run's eval.json.
+The records keep no checkpoint: when the return-conditioning check needs the best DT's first-seed model and only
+its records are here, that run is trained again with its recorded command, and the check stops unless the new
+run's evaluation equals the record episode for episode.
 Rows are run in order of what the findings need first (RUN_ORDER); `--report` writes RESULTS.md from the runs
 finished so far without running anything.
 
@@ -172,10 +175,11 @@ def _done(run: Runner, folder: Path, command: list[str], product: str) -> dict[s
     return None
 
 
-def _stamp(run: Runner, folder: Path, command: list[str], seconds: float, cpu: float, keep: bool) -> None:
+def _stamp(run: Runner, folder: Path, command: list[str], seconds: float, cpu: float, keep: bool,
+           extra: dict[str, Any] | None = None) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "reproduce.json").write_text(json.dumps({"command": run.portable(command), "seconds": seconds,
-                                                       "cpu_seconds": cpu, "commit": run.commit}))
+                                                       "cpu_seconds": cpu, "commit": run.commit, **(extra or {})}))
     record = run.record_of(folder) if keep else None
     if record is not None:  # staged beside and renamed into place, as the runs themselves are
         staging = record.with_name(record.name + ".staging")
@@ -244,10 +248,37 @@ def train_row(run: Runner, task: str, row: Row, store: Path, runs: Path, common:
             "return_mean": group.summary.return_mean, "eval_episodes": group.summary.episodes}
 
 
+def _episodes(evaluation: dict[str, Any]) -> list[tuple[Any, ...]]:
+    return [(r["seed"], r["success"], r["success_step"], r["length"], r["return"]) for r in evaluation["rows"]]
+
+
+def restore_checkpoint(run: Runner, source: Path, what: str) -> dict[str, Any]:
+    """A run taken from RECORDS has no checkpoint (they keep none): train it again with its recorded command,
+    which must give its recorded evaluation episode for episode (training and evaluation are deterministic on
+    one machine), or stop. Its time, as the step `what`, for the stamp of the evaluation that needed it."""
+    saved = json.loads((source / "reproduce.json").read_text())
+    recorded = json.loads((source / "eval.json").read_text())
+    command = [c.replace("$OUT", str(run.out)) for c in saved["command"]]
+    restored = source.with_name(source.name + ".retrain")
+    shutil.rmtree(restored, ignore_errors=True)
+    command[command.index("--out") + 1] = str(restored)
+    seconds, cpu = run(*command, what=what)
+    again = json.loads((restored / "eval.json").read_text())
+    if _episodes(again) != _episodes(recorded):
+        differ = sum(a != b for a, b in zip(_episodes(again), _episodes(recorded), strict=True))
+        sys.exit(f"error: {source}: trained again, its evaluation differs from its record in {differ} of "
+                 f"{len(recorded['rows'])} episodes (success {again['success_rate']:.0%} against "
+                 f"{recorded['success_rate']:.0%}): the conditioning check needs the recorded model")
+    shutil.copy2(restored / CHECKPOINT, source / CHECKPOINT)
+    shutil.rmtree(restored)
+    return {"what": what, "seconds": seconds, "cpu_seconds": cpu}
+
+
 def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episodes: int, workers: int,
                  targets: list[str], horizon: int | None = None) -> list[dict[str, Any]]:
     """The best DT's success and achieved return at several target returns (its first seed's run), on
-    episodes it was not picked on."""
+    episodes it was not picked on. When that run came from RECORDS, which keep no checkpoint, it is trained
+    again first (restore_checkpoint)."""
     out = []
     source = Path(best["paths"][0])
     for target in targets:
@@ -258,12 +289,19 @@ def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episo
         what = f"{task}: {best['key']} at target {target}"
         saved = _done(run, copy, command, "eval.json")
         if saved is None:
-            if run.dry or not (source / CHECKPOINT).is_file():  # --report, or its run came from RECORDS
+            if run.dry:  # --report
                 continue
+            extra = {}
+            if not (source / CHECKPOINT).is_file():
+                extra["retrained"] = restore_checkpoint(run, source, f"{task}: {best['key']} seed "
+                                                                     f"{best['seeds'][0]} trained again for its checkpoint")
             shutil.copytree(source, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json", "reproduce.json"))
             seconds, cpu = run(*command, what=what)
-            _stamp(run, copy, command, seconds, cpu, keep=True)
-            saved = {"seconds": seconds, "cpu_seconds": cpu}
+            _stamp(run, copy, command, seconds, cpu, keep=True, extra=extra)
+            saved = {"seconds": seconds, "cpu_seconds": cpu, **extra}
+        if retrained := saved.get("retrained"):  # its time carried across sittings with the evaluation's
+            run.timings.append((retrained["what"], float(retrained["seconds"])))
+            run.cpu += float(retrained["cpu_seconds"])
         run.timings.append((what, float(saved.get("seconds", 0.0))))
         run.cpu += float(saved.get("cpu_seconds", 0.0))
         ev = json.loads((copy / "eval.json").read_text())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -52,6 +53,33 @@ def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     log = (out / "commands.log").read_text()
     assert log.count("$ dtdata train ") == 2 and log.count("$ dtdata evaluate ") == 2
     assert json.loads((out / "results.json").read_text())["meta"]["seconds"] == seconds  # carried across sittings
+
+    # records keep no checkpoint: the conditioning check trains the best DT's first seed again, and stops unless
+    # that gives the recorded evaluation, episode for episode
+    seed0 = out / "lift" / "runs" / "dt1" / "seed0"
+    (seed0 / "checkpoint.pt").unlink()
+    for folder in (out / "lift" / "runs" / "dt1@max", out / "records" / "lift" / "runs" / "dt1@max"):
+        shutil.rmtree(folder)
+    recorded = (seed0 / "eval.json").read_text()
+    tampered = json.loads(recorded)
+    tampered["rows"][0]["return"] += 1e-9
+    (seed0 / "eval.json").write_text(json.dumps(tampered))
+    differs = _reproduce(out, "--records", str(out / "records"))
+    assert differs.returncode != 0 and "differs from its record in 1 of 1 episodes" in differs.stderr
+    assert not (out / "lift" / "runs" / "dt1@max" / "eval.json").exists()
+    (seed0 / "eval.json").write_text(recorded)
+    restored = _reproduce(out, "--records", str(out / "records"))
+    assert restored.returncode == 0, restored.stderr
+    log = (out / "commands.log").read_text()
+    assert log.count("$ dtdata train ") == 4 and log.count("$ dtdata evaluate ") == 3  # two retrains, one evaluate
+    assert (seed0 / "checkpoint.pt").is_file() and not (seed0.parent / "seed0.retrain").exists()
+    timings = dict(json.loads((out / "results.json").read_text())["meta"]["timings"])
+    assert timings["lift: dt1 seed 0 trained again for its checkpoint"] > 0
+    assert json.loads((out / "records" / "lift" / "runs" / "dt1@max" / "reproduce.json").read_text())["retrained"]
+    assert json.loads((out / "results.json").read_text())["tasks"][0]["conditioning"] == stats
+    again = _reproduce(out, "--records", str(out / "records"))  # resumed: the retrain's time is carried, not redone
+    assert again.returncode == 0 and (out / "commands.log").read_text().count("$ dtdata train ") == 4
+    assert dict(json.loads((out / "results.json").read_text())["meta"]["timings"]) == timings
 
     # another machine: a fresh work folder and the records of the first; --report runs nothing
     elsewhere = tmp_path / "elsewhere"
