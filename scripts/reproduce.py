@@ -13,8 +13,9 @@ outcome of the same command is kept and not run again, so an interrupted reprodu
 wall time is kept beside its run (`reproduce.json`), so the time of a table finished over several sittings is
 the sum of its commands' (their CPU seconds are kept too: on a busy machine wall time overstates the cost).
 Each finished run's records (its stamp, run.json, eval.json, metrics.parquet) are also copied to RECORDS
-(`results/` for the whole table, committed beside RESULTS.md): a later sitting on another machine takes a run
-from there instead of training it again, and every figure in RESULTS.md can be traced to its run's eval.json.
+(`results/` for the whole table, committed beside RESULTS.md), and so are the stamps of the store's stages: a
+later sitting on another machine takes a run from there instead of training it again, prepares a task's store only
+when a command needs it, and every figure in RESULTS.md can be traced to its run's eval.json.
 The records keep no checkpoint: when the return-conditioning check needs the best DT's first-seed model and only
 its records are here, that run is trained again with its recorded command, and the check stops unless the new
 run's evaluation equals the record episode for episode.
@@ -37,6 +38,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,13 +194,16 @@ def _stamp(run: Runner, folder: Path, command: list[str], seconds: float, cpu: f
         staging.rename(record)
 
 
-def step(run: Runner, folder: Path, command: list[str], product: str, what: str, keep: bool = False) -> bool:
-    """Run `command` unless `folder` (or RECORDS, for a kept step) already holds its finished product; whether
-    it is finished (with --report, unfinished steps are skipped)."""
+def step(run: Runner, folder: Path, command: list[str], product: str, what: str, keep: bool = False,
+         before: Callable[[], None] | None = None) -> bool:
+    """Run `command` (after `before()`, when given) unless `folder` (or RECORDS, for a kept step) already holds
+    its finished product; whether it is finished (with --report, unfinished steps are skipped)."""
     saved = _done(run, folder, command, product)
     if saved is None:
         if run.dry:
             return False
+        if before is not None:
+            before()
         seconds, cpu = run(*command, what=what)
         _stamp(run, folder, command, seconds, cpu, keep)
         saved = {"seconds": seconds, "cpu_seconds": cpu}
@@ -207,23 +212,60 @@ def step(run: Runner, folder: Path, command: list[str], product: str, what: str,
     return True
 
 
-def prepare_store(run: Runner, task: str, sizes: dict[str, int], work: Path, workers: int) -> Path:
-    data, store, prep = work / "data", work / "store", work / "prepared"
-    gen = ["generate", str(data), "--task", task, "--seed", "0", "--workers", str(workers),
-           *(x for s in ("ph", "mh", "mg") for x in (f"--{s}", str(sizes[s])))]
-    if _done(run, data, gen, f"{task}_mg.hdf5") is None and not run.dry:  # new data: the old store is stale
-        shutil.rmtree(store, ignore_errors=True)
-        shutil.rmtree(prep, ignore_errors=True)
-    step(run, data, gen, f"{task}_mg.hdf5", f"{task}: generate")
-    files = [str(data / f"{task}_{s}.hdf5") for s in ("ph", "mh", "mg")]
-    for verb, command in (("convert", ["convert", *files, "--out", str(store)]),
-                          ("relabel", ["relabel", str(store), "--workers", str(workers)]),
-                          ("quality", ["quality", str(store)])):
-        step(run, prep / verb, command, "reproduce.json", f"{task}: {verb}")
-    return store
+class Store:
+    """A task's store, prepared (generate, convert, relabel, quality) only when a command needs it: a sitting
+    whose every run is finished, here or in RECORDS, generates nothing. Each stage's stamp is kept in RECORDS too
+    (not its data), so the table's time counts the stages once, whichever sitting or machine ran them."""
+
+    def __init__(self, run: Runner, task: str, sizes: dict[str, int], work: Path, workers: int) -> None:
+        self.run, self.task, self.path, self.ready = run, task, work / "store", False
+        data, self.prep = work / "data", work / "prepared"
+        gen = ["generate", str(data), "--task", task, "--seed", "0", "--workers", str(workers),
+               *(x for s in ("ph", "mh", "mg") for x in (f"--{s}", str(sizes[s])))]
+        files = [str(data / f"{task}_{s}.hdf5") for s in ("ph", "mh", "mg")]
+        self.stages = [(data, gen, f"{task}_mg.hdf5", "generate"),
+                       *((self.prep / verb, command, "reproduce.json", verb) for verb, command in (
+                           ("convert", ["convert", *files, "--out", str(self.path)]),
+                           ("relabel", ["relabel", str(self.path), "--workers", str(workers)]),
+                           ("quality", ["quality", str(self.path)])))]
+
+    def _here(self, folder: Path, command: list[str], product: str) -> dict[str, Any] | None:
+        """The stage's stamp if this work folder holds its product (RECORDS hold no data)."""
+        return _matches(folder / "reproduce.json", self.run.portable(command)) if (folder / product).exists() else None
+
+    def ensure(self) -> None:
+        """Prepare the store unless this work folder holds every stage's outcome; new data makes the old store
+        and the stages after it stale."""
+        if self.ready or self.run.dry:
+            return
+        stale = False
+        for folder, command, product, verb in self.stages:
+            if not stale and self._here(folder, command, product) is not None and (verb == "generate"
+                                                                                    or self.path.is_dir()):
+                continue
+            if not stale:  # this stage and every one after it run again, on a fresh store
+                stale = True
+                shutil.rmtree(self.path, ignore_errors=True)
+                shutil.rmtree(self.prep, ignore_errors=True)
+            shutil.rmtree(folder, ignore_errors=True)
+            seconds, cpu = self.run(*command, what=f"{self.task}: {verb}")
+            _stamp(self.run, folder, command, seconds, cpu, keep=True)
+        self.ready = True
+
+    def timings(self) -> list[tuple[str, float, float]]:
+        """Each stage's wall and CPU seconds, from its stamp here or in RECORDS (none for a stage never run)."""
+        out = []
+        for folder, command, product, verb in self.stages:
+            saved = self._here(folder, command, product)
+            record = self.run.record_of(folder)
+            if saved is None and record is not None:
+                saved = _matches(record / "reproduce.json", self.run.portable(command))
+            if saved is not None:
+                out.append((f"{self.task}: {verb}", float(saved.get("seconds", 0.0)), float(saved.get("cpu_seconds", 0.0))))
+        return out
 
 
-def train_row(run: Runner, task: str, row: Row, store: Path, runs: Path, common: list[str],
+def train_row(run: Runner, task: str, row: Row, store: Store, runs: Path, common: list[str],
               seeds: tuple[int, ...]) -> dict[str, Any] | None:
     """The row trained and evaluated once per seed; its per-seed runs and their group summary (None when no
     seed's run is finished, with --report)."""
@@ -232,8 +274,9 @@ def train_row(run: Runner, task: str, row: Row, store: Path, runs: Path, common:
     folders = []
     for seed in seeds:
         run_dir = runs / row.key / f"seed{seed}"
-        command = ["train", str(store), "--out", str(run_dir), *row.args, "--seed", str(seed), *common]
-        if step(run, run_dir, command, "eval.json", f"{task}: {row.label} (seed {seed})", keep=True):
+        command = ["train", str(store.path), "--out", str(run_dir), *row.args, "--seed", str(seed), *common]
+        if step(run, run_dir, command, "eval.json", f"{task}: {row.label} (seed {seed})", keep=True,
+                before=store.ensure):
             folders.append(run_dir)
     if not folders:
         return None
@@ -252,7 +295,7 @@ def _episodes(evaluation: dict[str, Any]) -> list[tuple[Any, ...]]:
     return [(r["seed"], r["success"], r["success_step"], r["length"], r["return"]) for r in evaluation["rows"]]
 
 
-def restore_checkpoint(run: Runner, source: Path, what: str) -> dict[str, Any]:
+def restore_checkpoint(run: Runner, store: Store, source: Path, what: str) -> dict[str, Any]:
     """A run taken from RECORDS has no checkpoint (they keep none): train it again with its recorded command,
     which must give its recorded evaluation episode for episode (training and evaluation are deterministic on
     one machine), or stop. Its time, as the step `what`, for the stamp of the evaluation that needed it."""
@@ -262,6 +305,7 @@ def restore_checkpoint(run: Runner, source: Path, what: str) -> dict[str, Any]:
     restored = source.with_name(source.name + ".retrain")
     shutil.rmtree(restored, ignore_errors=True)
     command[command.index("--out") + 1] = str(restored)
+    store.ensure()
     seconds, cpu = run(*command, what=what)
     again = json.loads((restored / "eval.json").read_text())
     if _episodes(again) != _episodes(recorded):
@@ -274,7 +318,7 @@ def restore_checkpoint(run: Runner, source: Path, what: str) -> dict[str, Any]:
     return {"what": what, "seconds": seconds, "cpu_seconds": cpu}
 
 
-def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episodes: int, workers: int,
+def conditioning(run: Runner, task: str, store: Store, best: dict[str, Any], runs: Path, episodes: int, workers: int,
                  targets: list[str], horizon: int | None = None) -> list[dict[str, Any]]:
     """The best DT's success and achieved return at several target returns (its first seed's run), on
     episodes it was not picked on. When that run came from RECORDS, which keep no checkpoint, it is trained
@@ -293,7 +337,7 @@ def conditioning(run: Runner, task: str, best: dict[str, Any], runs: Path, episo
                 continue
             extra = {}
             if not (source / CHECKPOINT).is_file():
-                extra["retrained"] = restore_checkpoint(run, source, f"{task}: {best['key']} seed "
+                extra["retrained"] = restore_checkpoint(run, store, source, f"{task}: {best['key']} seed "
                                                                      f"{best['seeds'][0]} trained again for its checkpoint")
             shutil.copytree(source, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json", "reproduce.json"))
             seconds, cpu = run(*command, what=what)
@@ -322,7 +366,7 @@ def budget_args(args: argparse.Namespace, task: str) -> list[str]:
 def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict[str, int]) -> dict[str, Any]:
     work = args.out / task
     start = len(run.timings)
-    store = prepare_store(run, task, sizes, work, args.workers)
+    store = Store(run, task, sizes, work, args.workers)
     budget = budget_args(args, task)
     common = [*budget, "--eval-episodes", str(args.episodes), "--eval-seed", str(args.eval_seed),
               "--workers", str(args.workers), *(["--eval-horizon", str(args.horizon)] if args.horizon else [])]
@@ -336,8 +380,11 @@ def reproduce_task(run: Runner, task: str, args: argparse.Namespace, sizes: dict
     ranking = [r for r in rows if r["key"] in {"pbc25", *(x.key for x in RANKINGS)}]
     dts = [r for r in table if r["model"] == "dt" and r["data"] != "ph"]
     best = max(dts, key=lambda r: (r["success_mean"], r["return_mean"]), default=None)
-    cond = conditioning(run, task, best, work / "runs", args.episodes, args.workers, args.targets,
+    cond = conditioning(run, task, store, best, work / "runs", args.episodes, args.workers, args.targets,
                         args.horizon) if best else []
+    stages = store.timings()  # first in the time table, as they ran first
+    run.timings[start:start] = [(what, seconds) for what, seconds, _ in stages]
+    run.cpu += sum(cpu for *_, cpu in stages)
     seconds = sum(s for _, s in run.timings[start:])
     missing = [r.label for r in wanted if trained[r.key] is None or len(trained[r.key]["seeds"]) < len(args.seeds)]
     return {"task": task, "sizes": sizes, "budget": budget, "rows": table, "ranking": ranking, "best_dt": best and best["key"],

@@ -29,6 +29,10 @@ def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     assert first.returncode == 0, first.stderr
     assert sorted(p.name for p in (out / "records" / "lift" / "runs" / "dt1" / "seed0").iterdir()) == [
         "eval.json", "metrics.parquet", "reproduce.json", "run.json"]
+    # the store's stages keep their stamps in the records, not their data
+    assert sorted(str(p.relative_to(out / "records" / "lift")) for p in (out / "records" / "lift").glob("[dp]*/**/*")
+                  if p.is_file()) == ["data/reproduce.json", "prepared/convert/reproduce.json",
+                                      "prepared/quality/reproduce.json", "prepared/relabel/reproduce.json"]
     text = (out / "RESULTS.md").read_text()
     assert "| DT-1 (GMM) | ph+mh+mg |" in text and "85% / 397" in text  # the seed's figure beside the row
     assert "### Return conditioning (dt1" in text and "| p10 |" in text and "| max |" in text
@@ -81,11 +85,18 @@ def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     assert again.returncode == 0 and (out / "commands.log").read_text().count("$ dtdata train ") == 4
     assert dict(json.loads((out / "results.json").read_text())["meta"]["timings"]) == timings
 
-    # another machine: a fresh work folder and the records of the first; --report runs nothing
+    # another machine: a fresh work folder and the records of the first; --report runs nothing, and neither does
+    # the table itself, every run being finished (no data is generated for nothing); both count the same time
     elsewhere = tmp_path / "elsewhere"
     report = _reproduce(elsewhere, "--records", str(out / "records"), "--report")
     assert report.returncode == 0, report.stderr
     assert not (elsewhere / "commands.log").exists() or "$ dtdata" not in (elsewhere / "commands.log").read_text()
+    assert dict(json.loads((elsewhere / "results.json").read_text())["meta"]["timings"]) == timings
+    finished = _reproduce(tmp_path / "finished", "--records", str(out / "records"))
+    assert finished.returncode == 0, finished.stderr
+    assert not (tmp_path / "finished" / "commands.log").exists()  # no command ran
+    assert not (tmp_path / "finished" / "lift" / "data").exists()
+    assert dict(json.loads((tmp_path / "finished" / "results.json").read_text())["meta"]["timings"]) == timings
     moved = json.loads((elsewhere / "results.json").read_text())["tasks"][0]
     assert moved["rows"][0]["success_rates"] == row["success_rates"] and moved["unfinished"] == []
     assert [c["target"] for c in moved["conditioning"]] == ["p10", "max"]
