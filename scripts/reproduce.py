@@ -139,6 +139,10 @@ class Runner:
     def portable(self, command: list[str]) -> list[str]:
         return [c.replace(str(self.out), "$OUT") for c in command]
 
+    def local(self, command: list[str]) -> list[str]:
+        """A stamped (portable) command for this work folder."""
+        return [c.replace("$OUT", str(self.out)) for c in command]
+
     def record_of(self, folder: Path) -> Path | None:
         if self.records is None:
             return None
@@ -161,12 +165,17 @@ def _matches(stamp: Path, command: list[str]) -> dict[str, Any] | None:
     return None
 
 
+def _here(run: Runner, folder: Path, command: list[str], product: str) -> dict[str, Any] | None:
+    """The finished command's stamp if this work folder holds its `product`."""
+    return _matches(folder / "reproduce.json", run.portable(command)) if (folder / product).exists() else None
+
+
 def _done(run: Runner, folder: Path, command: list[str], product: str) -> dict[str, Any] | None:
     """The finished command's stamp if `folder` holds its `product`, restoring the folder from RECORDS when only
     they hold it; else None (and a clean folder)."""
-    key = run.portable(command)
-    if (folder / product).exists() and (saved := _matches(folder / "reproduce.json", key)):
+    if saved := _here(run, folder, command, product):
         return saved
+    key = run.portable(command)
     record = run.record_of(folder)
     if record is not None and (record / product).exists() and (saved := _matches(record / "reproduce.json", key)):
         shutil.rmtree(folder, ignore_errors=True)
@@ -229,24 +238,17 @@ class Store:
                            ("relabel", ["relabel", str(self.path), "--workers", str(workers)]),
                            ("quality", ["quality", str(self.path)])))]
 
-    def _here(self, folder: Path, command: list[str], product: str) -> dict[str, Any] | None:
-        """The stage's stamp if this work folder holds its product (RECORDS hold no data)."""
-        return _matches(folder / "reproduce.json", self.run.portable(command)) if (folder / product).exists() else None
-
     def ensure(self) -> None:
-        """Prepare the store unless this work folder holds every stage's outcome; new data makes the old store
-        and the stages after it stale."""
+        """Run the stages from the first whose outcome this work folder lacks (RECORDS hold no data), and every
+        one after it; from new data or a new conversion, on a fresh store."""
         if self.ready or self.run.dry:
             return
-        stale = False
-        for folder, command, product, verb in self.stages:
-            if not stale and self._here(folder, command, product) is not None and (verb == "generate"
-                                                                                    or self.path.is_dir()):
-                continue
-            if not stale:  # this stage and every one after it run again, on a fresh store
-                stale = True
-                shutil.rmtree(self.path, ignore_errors=True)
-                shutil.rmtree(self.prep, ignore_errors=True)
+        done = [_here(self.run, folder, command, product) is not None for folder, command, product, _ in self.stages]
+        first = next((i for i, d in enumerate(done) if not d or (i > 0 and not self.path.is_dir())), len(done))
+        if first <= 1:  # generate or convert runs again: the store and the stages after it are stale
+            shutil.rmtree(self.path, ignore_errors=True)
+            shutil.rmtree(self.prep, ignore_errors=True)
+        for folder, command, _, verb in self.stages[first:]:
             shutil.rmtree(folder, ignore_errors=True)
             seconds, cpu = self.run(*command, what=f"{self.task}: {verb}")
             _stamp(self.run, folder, command, seconds, cpu, keep=True)
@@ -256,7 +258,7 @@ class Store:
         """Each stage's wall and CPU seconds, from its stamp here or in RECORDS (none for a stage never run)."""
         out = []
         for folder, command, product, verb in self.stages:
-            saved = self._here(folder, command, product)
+            saved = _here(self.run, folder, command, product)
             record = self.run.record_of(folder)
             if saved is None and record is not None:
                 saved = _matches(record / "reproduce.json", self.run.portable(command))
@@ -301,7 +303,7 @@ def restore_checkpoint(run: Runner, store: Store, source: Path, what: str) -> di
     one machine), or stop. Its time, as the step `what`, for the stamp of the evaluation that needed it."""
     saved = json.loads((source / "reproduce.json").read_text())
     recorded = json.loads((source / "eval.json").read_text())
-    command = [c.replace("$OUT", str(run.out)) for c in saved["command"]]
+    command = run.local(saved["command"])
     restored = source.with_name(source.name + ".retrain")
     shutil.rmtree(restored, ignore_errors=True)
     command[command.index("--out") + 1] = str(restored)

@@ -101,6 +101,18 @@ def test_tiny_reproduction_writes_every_section_and_resumes(tmp_path):
     assert moved["rows"][0]["success_rates"] == row["success_rates"] and moved["unfinished"] == []
     assert [c["target"] for c in moved["conditioning"]] == ["p10", "max"]
 
+    # an interrupted relabel: the store is prepared again from that stage on, on the converted store it had
+    from reproduce import TINY, Runner, Store
+
+    (out / "lift" / "prepared" / "relabel" / "reproduce.json").unlink()
+    converted = (out / "lift" / "prepared" / "convert" / "reproduce.json").read_text()
+    Store(Runner([sys.executable, "-m", "dtdata.cli"], out, out / "records"), "lift", TINY["lift"], out / "lift",
+          1).ensure()
+    log = (out / "commands.log").read_text()
+    assert log.count("$ dtdata relabel ") == 2 and log.count("$ dtdata quality ") == 2
+    assert log.count("$ dtdata generate ") == 1 and log.count("$ dtdata convert ") == 1
+    assert (out / "lift" / "prepared" / "convert" / "reproduce.json").read_text() == converted
+
     bad = _reproduce(out, "--rows", "dt7")
     assert bad.returncode != 0 and "unknown rows ['dt7']" in bad.stderr
 
