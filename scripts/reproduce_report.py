@@ -117,11 +117,22 @@ def figure(task: dict[str, Any], path: Path) -> Path | None:
     return path
 
 
-#: what a task's table was run with before, kept beside it (results/) and named under its table
-EARLIER = {"can": ("Can's first runs were capped at 4000 gradient steps, 2.6 of their 10 epochs (Can-All has 99,498 "
-                   "steps): naive BC reached 4 / 6 / 4% over its 3 seeds, DT-3 0 / 4 / 68%, DT-3 with the previous "
-                   "action 0% (seed 0), on the same evaluation episodes. Their records are in "
-                   "results/can-4000-steps; the cap is now 16,000, so every Can row trains its 10 epochs.")}
+#: notes under a task's table: what it was run with before (its records kept in results/), and what was measured
+#: outside the table to explain a row
+NOTES = {"can": (
+    "Can's first runs were capped at 4000 gradient steps, 2.6 of their 10 epochs (Can-All has 99,498 steps): naive BC "
+    "reached 4 / 6 / 4% over its 3 seeds, DT-3 0 / 4 / 68%, DT-3 with the previous action 0% (seed 0), on the same "
+    "evaluation episodes. Their records are in results/can-4000-steps; the cap is now 16,000, so every Can row "
+    "trains its 10 epochs.",
+    "Can's PH-only row is far from robomimic's Can PH level (90% or more); the head holds it back, not the steps or "
+    "the data size. All on env seeds 2000–2019, a range this table never uses, DT-1 at training seed 0: on this "
+    "table's 20 PH demos, 6,000 steps got 1/20 against the row's 1,500 steps' 4/20. On a Can PH set of its own "
+    "(`dtdata generate --task can --ph 100 --mh 0 --mg 0 --seed 7`, the table's budget rule) the GMM head got 1/20 "
+    "on the first 20 demos and 2/20 on all 100; `--head deterministic` got 18/20 on the same 20 demos (15/20 on all "
+    "100, and 6/20 there with training seed 1). On the 100 demos' training windows the action the GMM plays is off "
+    "the demonstrated one by 0.19 in z, the deterministic head's by 0.08: the policy reaches the can and does not "
+    "come down onto it. On Can-All one seed of DT-3 got 15/20 on those env seeds with the GMM head and 10/20 with a "
+    "deterministic one, so GMM stays the default; DT-20 deterministic is among the `--extras` rows, not run here.")}
 
 
 def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path) -> None:
@@ -166,8 +177,8 @@ def write_results(tasks: list[dict[str, Any]], meta: dict[str, Any], path: Path)
         lines += [*_rows_table(task["rows"]), ""]
         if task.get("unfinished"):
             lines += ["Not finished yet (rows without all their seeds): " + "; ".join(task["unfinished"]) + ".", ""]
-        if task["task"] in EARLIER and not (meta.get("tiny") or meta.get("quick")):
-            lines += [EARLIER[task["task"]], ""]
+        if task["task"] in NOTES and not (meta.get("tiny") or meta.get("quick")):
+            lines += [line for note in NOTES[task["task"]] for line in (note, "")]
         if task["conditioning"]:
             lines += [f"### Return conditioning ({task['best_dt']}, the best DT above, its seed-{meta['seeds'][0]} run; "
                       f"episodes from seed {meta['conditioning_seed']}, not those it was picked on)", "",
