@@ -63,7 +63,7 @@ demo: install
 	DEMO=$(DEMO) bash scripts/demo.sh
 
 # The seed's result table on generated Lift-All and Can-All -> RESULTS.md (hours on 2 cores: RESULTS.md says how
-# many; resumable, finished runs kept in results/). QUICK=1: one seed, 20 episodes, a quarter of the budget.
+# many; resumable, finished runs kept in results/). QUICK=1: one seed, 20 episodes, a quarter of the budget (65 min).
 reproduce: install
 	$(UV) -c constraints.txt -e '.[results]'
 	$(COMPILE)

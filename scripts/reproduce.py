@@ -427,7 +427,7 @@ def main() -> None:
                         help="steps per evaluation episode (default: the sources', as dtdata evaluate)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quick", action="store_true",
-                        help="1 seed, 20 episodes, a quarter of the training budget: a first look in under an hour")
+                        help="1 seed, 20 episodes, a quarter of the training budget: a first look (65 min on 2 cores)")
     parser.add_argument("--tiny", action="store_true", help="tiny data, 20 steps, 2 episodes of 60 steps: checks that it runs")
     parser.add_argument("--records", type=Path, default=None,
                         help="where each finished run's records are kept and taken from (default results/ for the "
