@@ -170,14 +170,21 @@ def _here(run: Runner, folder: Path, command: list[str], product: str) -> dict[s
     return _matches(folder / "reproduce.json", run.portable(command)) if (folder / product).exists() else None
 
 
+def _recorded(run: Runner, folder: Path, command: list[str], product: str = "reproduce.json") -> dict[str, Any] | None:
+    """The finished command's stamp if RECORDS hold its `product` (by default only the stamp, all that RECORDS keep
+    of a data stage)."""
+    record = run.record_of(folder)
+    if record is None or not (record / product).exists():
+        return None
+    return _matches(record / "reproduce.json", run.portable(command))
+
+
 def _done(run: Runner, folder: Path, command: list[str], product: str) -> dict[str, Any] | None:
     """The finished command's stamp if `folder` holds its `product`, restoring the folder from RECORDS when only
     they hold it; else None (and a clean folder)."""
     if saved := _here(run, folder, command, product):
         return saved
-    key = run.portable(command)
-    record = run.record_of(folder)
-    if record is not None and (record / product).exists() and (saved := _matches(record / "reproduce.json", key)):
+    if (record := run.record_of(folder)) is not None and (saved := _recorded(run, folder, command, product)):
         shutil.rmtree(folder, ignore_errors=True)
         shutil.copytree(record, folder)
         return saved
@@ -204,18 +211,22 @@ def _stamp(run: Runner, folder: Path, command: list[str], seconds: float, cpu: f
 
 
 def step(run: Runner, folder: Path, command: list[str], product: str, what: str, keep: bool = False,
-         before: Callable[[], None] | None = None) -> bool:
+         before: Callable[[], dict[str, Any] | None] | None = None) -> bool:
     """Run `command` (after `before()`, when given) unless `folder` (or RECORDS, for a kept step) already holds
-    its finished product; whether it is finished (with --report, unfinished steps are skipped)."""
+    its finished product; whether it is finished (with --report, unfinished steps are skipped). What `before`
+    returns goes into the stamp; its "retrained" entry, a command run only so that this one could, is counted
+    with it in every sitting (restore_checkpoint)."""
     saved = _done(run, folder, command, product)
     if saved is None:
         if run.dry:
             return False
-        if before is not None:
-            before()
+        extra = (before() if before is not None else None) or {}
         seconds, cpu = run(*command, what=what)
-        _stamp(run, folder, command, seconds, cpu, keep)
-        saved = {"seconds": seconds, "cpu_seconds": cpu}
+        _stamp(run, folder, command, seconds, cpu, keep, extra)
+        saved = {"seconds": seconds, "cpu_seconds": cpu, **extra}
+    if retrained := saved.get("retrained"):
+        run.timings.append((retrained["what"], float(retrained["seconds"])))
+        run.cpu += float(retrained["cpu_seconds"])
     run.timings.append((what, float(saved.get("seconds", 0.0))))
     run.cpu += float(saved.get("cpu_seconds", 0.0))
     return True
@@ -243,8 +254,9 @@ class Store:
         one after it; from new data or a new conversion, on a fresh store."""
         if self.ready or self.run.dry:
             return
-        done = [_here(self.run, folder, command, product) is not None for folder, command, product, _ in self.stages]
-        first = next((i for i, d in enumerate(done) if not d or (i > 0 and not self.path.is_dir())), len(done))
+        first = next((i for i, (folder, command, product, _) in enumerate(self.stages)
+                      if (i > 0 and not self.path.is_dir()) or _here(self.run, folder, command, product) is None),
+                     len(self.stages))
         if first <= 1:  # generate or convert runs again: the store and the stages after it are stale
             shutil.rmtree(self.path, ignore_errors=True)
             shutil.rmtree(self.prep, ignore_errors=True)
@@ -258,10 +270,7 @@ class Store:
         """Each stage's wall and CPU seconds, from its stamp here or in RECORDS (none for a stage never run)."""
         out = []
         for folder, command, product, verb in self.stages:
-            saved = _here(self.run, folder, command, product)
-            record = self.run.record_of(folder)
-            if saved is None and record is not None:
-                saved = _matches(record / "reproduce.json", self.run.portable(command))
+            saved = _here(self.run, folder, command, product) or _recorded(self.run, folder, command)
             if saved is not None:
                 out.append((f"{self.task}: {verb}", float(saved.get("seconds", 0.0)), float(saved.get("cpu_seconds", 0.0))))
         return out
@@ -332,24 +341,18 @@ def conditioning(run: Runner, task: str, store: Store, best: dict[str, Any], run
         command = ["evaluate", str(copy), "--target-return", target, "--episodes", str(episodes),
                    "--seed", str(CONDITIONING_SEED), "--workers", str(workers), "--no-record",
                    *(["--eval-horizon", str(horizon)] if horizon else [])]
-        what = f"{task}: {best['key']} at target {target}"
-        saved = _done(run, copy, command, "eval.json")
-        if saved is None:
-            if run.dry:  # --report
-                continue
+
+        def prepare(copy: Path = copy) -> dict[str, Any]:
             extra = {}
             if not (source / CHECKPOINT).is_file():
                 extra["retrained"] = restore_checkpoint(run, store, source, f"{task}: {best['key']} seed "
                                                                      f"{best['seeds'][0]} trained again for its checkpoint")
             shutil.copytree(source, copy, ignore=shutil.ignore_patterns("rollouts", "eval.json", "reproduce.json"))
-            seconds, cpu = run(*command, what=what)
-            _stamp(run, copy, command, seconds, cpu, keep=True, extra=extra)
-            saved = {"seconds": seconds, "cpu_seconds": cpu, **extra}
-        if retrained := saved.get("retrained"):  # its time carried across sittings with the evaluation's
-            run.timings.append((retrained["what"], float(retrained["seconds"])))
-            run.cpu += float(retrained["cpu_seconds"])
-        run.timings.append((what, float(saved.get("seconds", 0.0))))
-        run.cpu += float(saved.get("cpu_seconds", 0.0))
+            return extra
+
+        if not step(run, copy, command, "eval.json", f"{task}: {best['key']} at target {target}", keep=True,
+                    before=prepare):
+            continue  # --report: not evaluated yet
         ev = json.loads((copy / "eval.json").read_text())
         out.append({"target": target, "target_return": ev["target_return"], "success_rate": ev["success_rate"],
                     "success_ci95": ev["success_ci95"], "return_mean": ev["return_mean"], "episodes": ev["episodes"]})

@@ -129,9 +129,7 @@ NOTES = {"can": (
     "table's 20 PH demos, 6,000 steps got 1/20 against the row's 1,500 steps' 4/20. On a Can PH set of its own "
     "(`dtdata generate --task can --ph 100 --mh 0 --mg 0 --seed 7`, the table's budget rule) the GMM head got 1/20 "
     "on the first 20 demos and 2/20 on all 100; `--head deterministic` got 18/20 on the same 20 demos (15/20 on all "
-    "100, and 6/20 there with training seed 1). On the 100 demos' training windows the action the GMM plays is off "
-    "the demonstrated one by 0.19 in z, the deterministic head's by 0.08: the policy reaches the can and does not "
-    "come down onto it. On Can-All one seed of DT-3 got 15/20 on those env seeds with the GMM head and 10/20 with a "
+    "100, and 6/20 there with training seed 1); the GMM policy's failures stop at reaching the can. On Can-All one seed of DT-3 got 15/20 on those env seeds with the GMM head and 10/20 with a "
     "deterministic one, so GMM stays the default; DT-20 deterministic is among the `--extras` rows, not run here.")}
 
 
